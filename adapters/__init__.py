@@ -1,0 +1,1 @@
+"""stomax adapters: one plugin per upstream codebase."""
