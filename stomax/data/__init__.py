@@ -1,0 +1,1 @@
+"""Datasets for stomax (QM9 with EDM's split)."""

@@ -1,0 +1,254 @@
+"""QM9 from the ``qm9pack`` PyPI package, split exactly like EDM.
+
+qm9pack ships QM9 (130,831 molecules: GDB-9 minus the 3,054 "uncharacterized"
+ones) as CSV files.  EDM (via Cormorant's ``gen_splits_gdb9``) takes those
+molecules in ascending GDB index order, draws ``np.random.seed(0);
+np.random.permutation(130831)`` and uses the first 100,000 positions as train,
+the next 17,748 as valid and the last 13,083 as test; rows of each split are
+stored in ascending GDB order.  We rebuild that split here without any
+download (see ``tests/test_data_qm9.py`` for the proof that it is EDM's).
+
+Parsed arrays are cached under ``$STOMAX_CACHE`` (default ``~/.cache/stomax``).
+"""
+from __future__ import annotations
+
+import ast
+import csv
+import hashlib
+import importlib.util
+import json
+import os
+import pathlib
+import tempfile
+
+import numpy as np
+
+__all__ = [
+    "SPLITS", "SPLIT_SIZES", "ATOM_DECODER", "CHARGE_TO_TYPE", "MAX_ATOMS",
+    "data_folder", "cache_dir", "load_all", "split_indices", "load_split",
+    "train_smiles", "EDM_PROPERTY_KEYS",
+]
+
+SPLITS = ("train", "valid", "test")
+SPLIT_SIZES = {"train": 100_000, "valid": 17_748, "test": 13_083}
+N_MOLECULES = 130_831
+ATOM_DECODER = ("H", "C", "N", "O", "F")
+ATOMIC_NUMBERS = {"H": 1, "C": 6, "N": 7, "O": 8, "F": 9}
+CHARGE_TO_TYPE = {1: 0, 6: 1, 7: 2, 8: 3, 9: 4}
+MAX_ATOMS = 29
+_CACHE_VERSION = "1"
+
+# qm9pack column -> key used in the EDM / Cormorant npz files (same units as
+# the raw QM9 xyz files, which is what EDM stores).
+_PROPERTY_COLUMNS = {
+    "A": "RotA_GHz", "B": "RotB_GHz", "C": "RotC_GHz", "mu": "Dipole_debye",
+    "alpha": "Polarizability_bohr3", "homo": "HOMO_au", "lumo": "LUMO_au",
+    "gap": "HOMO_LUMO_gap_au", "r2": "R2_bohr2", "zpve": "ZPVE_au",
+    "U0": "InternalEnergy_0K_au", "U": "InternalEnergy_298K_au",
+    "H": "Enthalphy_298K_au", "G": "GibbsFreeEnergy_298K_au",
+    "Cv": "Heatcapacity_Cv_cal_mol_K",
+}
+EDM_PROPERTY_KEYS = tuple(_PROPERTY_COLUMNS) + ("omega1",)
+
+
+def data_folder() -> pathlib.Path:
+    """Folder holding qm9pack's CSV files (found without importing qm9pack,
+    whose ``__init__`` needs ``pkg_resources``)."""
+    env = os.environ.get("STOMAX_QM9PACK_DATA")
+    if env:
+        return pathlib.Path(env)
+    spec = importlib.util.find_spec("qm9pack")
+    if spec is None or not spec.submodule_search_locations:
+        raise FileNotFoundError(
+            "qm9pack is not installed (pip install qm9pack); it provides the QM9 CSV files")
+    for loc in spec.submodule_search_locations:
+        p = pathlib.Path(loc) / "data"
+        if (p / "qm9_part1.csv").exists():
+            return p
+    raise FileNotFoundError("qm9pack is installed but its data/qm9_part*.csv files are missing")
+
+
+def _csv_files() -> list[pathlib.Path]:
+    folder = data_folder()
+    files = sorted(folder.glob("qm9_part*.csv"))
+    if not files:
+        raise FileNotFoundError(f"no qm9_part*.csv in {folder}")
+    return files
+
+
+def cache_dir() -> pathlib.Path:
+    d = pathlib.Path(os.environ.get("STOMAX_CACHE") or pathlib.Path.home() / ".cache" / "stomax")
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def _source_key() -> str:
+    h = hashlib.sha1(_CACHE_VERSION.encode())
+    for f in _csv_files():
+        st = f.stat()
+        h.update(f"{f.name}:{st.st_size}".encode())
+    return h.hexdigest()[:12]
+
+
+def _atomic_save(path: pathlib.Path, **arrays) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")
+    os.close(fd)
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _parse_float(s: str) -> float:
+    return float(s.replace("*^", "e"))
+
+
+def _parse_float_list(s: str) -> np.ndarray:
+    """'[[1.,0.5],[2E-6,3]]' -> flat float64 array (qm9pack writes Python-style
+    floats such as '0.' that JSON rejects)."""
+    body = s.replace("[", " ").replace("]", " ").replace("*^", "e").replace(",", " ").split()
+    return np.array(body, dtype=np.float64)
+
+
+def _parse_csvs() -> dict[str, np.ndarray]:
+    csv.field_size_limit(1 << 30)
+    index, nat, charges, pos, omega1 = [], [], [], [], []
+    props = {k: [] for k in _PROPERTY_COLUMNS}
+    for path in _csv_files():
+        with open(path, newline="") as f:
+            reader = csv.reader(f)
+            header = next(reader)
+            col = {name: i for i, name in enumerate(header)}
+            ie, ix, ii, ifr = col["Elements"], col["XYZ_Ang"], col["Index"], col["Harmonic_Freq_cmi"]
+            pcols = {k: col[v] for k, v in _PROPERTY_COLUMNS.items()}
+            for row in reader:
+                if not row:
+                    continue
+                elements = ast.literal_eval(row[ie])
+                xyz = _parse_float_list(row[ix]).reshape(-1, 3)
+                if len(elements) != len(xyz):
+                    raise ValueError(f"qm9pack row {row[ii]}: {len(elements)} elements vs {len(xyz)} positions")
+                index.append(int(row[ii]))
+                nat.append(len(elements))
+                charges.append([ATOMIC_NUMBERS[e] for e in elements])
+                pos.append(xyz)
+                freqs = _parse_float_list(row[ifr])
+                omega1.append(float(freqs.max()) if freqs.size else 0.0)
+                for k, c in pcols.items():
+                    props[k].append(_parse_float(row[c]))
+    order = np.argsort(np.asarray(index), kind="stable")
+    M = len(index)
+    P = np.zeros((M, MAX_ATOMS, 3), dtype=np.float64)
+    Z = np.zeros((M, MAX_ATOMS), dtype=np.int64)
+    for row_out, i in enumerate(order):
+        n = nat[i]
+        P[row_out, :n] = pos[i]
+        Z[row_out, :n] = charges[i]
+    out = {
+        "index": np.asarray(index, dtype=np.int64)[order],
+        "num_atoms": np.asarray(nat, dtype=np.int64)[order],
+        "charges": Z,
+        # EDM parses text -> Python float -> float32 tensor; do the same.
+        "positions": P.astype(np.float32),
+        "omega1": np.asarray(omega1, dtype=np.float64)[order],
+    }
+    for k, v in props.items():
+        out[k] = np.asarray(v, dtype=np.float64)[order]
+    return out
+
+
+def load_all(refresh: bool = False) -> dict[str, np.ndarray]:
+    """All 130,831 molecules in ascending GDB index order (cached)."""
+    path = cache_dir() / f"qm9_all_{_source_key()}.npz"
+    if path.exists() and not refresh:
+        try:
+            with np.load(path) as f:
+                return {k: f[k] for k in f.files}
+        except Exception:  # corrupt cache: rebuild
+            pass
+    data = _parse_csvs()
+    if len(data["index"]) != N_MOLECULES:
+        raise ValueError(f"expected {N_MOLECULES} QM9 molecules in qm9pack, found {len(data['index'])}")
+    if len(np.unique(data["index"])) != N_MOLECULES:
+        raise ValueError("duplicate GDB indices in qm9pack CSVs")
+    _atomic_save(path, **data)
+    return data
+
+
+def split_indices() -> dict[str, np.ndarray]:
+    """Row positions (into :func:`load_all`'s GDB-sorted order) of each split,
+    sorted ascending -- EDM's ``gen_splits_gdb9`` recipe."""
+    rng = np.random.RandomState(0)  # identical stream to np.random.seed(0)
+    perm = rng.permutation(N_MOLECULES)
+    a, b = SPLIT_SIZES["train"], SPLIT_SIZES["train"] + SPLIT_SIZES["valid"]
+    parts = {"train": perm[:a], "valid": perm[a:b], "test": perm[b:]}
+    return {k: np.sort(v) for k, v in parts.items()}
+
+
+def _check_split(split: str) -> str:
+    s = {"val": "valid", "validation": "valid"}.get(split, split)
+    if s not in SPLITS:
+        raise ValueError(f"unknown QM9 split {split!r}; choose one of {SPLITS}")
+    return s
+
+
+def load_split(split: str, *, properties: bool = False) -> dict[str, np.ndarray]:
+    """One split of QM9 with EDM's split, in ascending GDB order.
+
+    Returns numpy arrays: ``positions`` (M,29,3) float32 Angstrom,
+    ``atom_types`` (M,29) int64 (H,C,N,O,F = 0..4; padding = 0, use the mask),
+    ``charges`` (M,29) int64 atomic numbers (0 = padding), ``node_mask``
+    (M,29) bool, ``num_atoms`` (M,) int64 and ``index`` (M,) GDB index.
+    With ``properties=True`` also the QM9 properties EDM stores (raw units).
+    """
+    split = _check_split(split)
+    data = load_all()
+    rows = split_indices()[split]
+    charges = data["charges"][rows]
+    lut = np.zeros(10, dtype=np.int64)
+    for z, t in CHARGE_TO_TYPE.items():
+        lut[z] = t
+    out = {
+        "positions": data["positions"][rows],
+        "atom_types": lut[charges],
+        "charges": charges,
+        "node_mask": charges > 0,
+        "num_atoms": data["num_atoms"][rows],
+        "index": data["index"][rows],
+    }
+    if properties:
+        for k in EDM_PROPERTY_KEYS:
+            out[k] = data[k][rows]
+    return out
+
+
+def train_smiles(refresh: bool = False, n_jobs: int | None = None) -> list[str]:
+    """Canonical SMILES (our evaluator's pipeline: EDM bonds -> RDKit ->
+    largest fragment) of every valid training molecule, in split order.
+    Cached."""
+    path = cache_dir() / f"qm9_train_smiles_{_source_key()}_{_smiles_pipeline_key()}.json"
+    if path.exists() and not refresh:
+        try:
+            return json.loads(path.read_text())
+        except Exception:
+            pass
+    from stomax.evaluate import evaluate
+
+    d = load_split("train")
+    rep = evaluate(d["positions"], d["atom_types"], d["node_mask"], dataset="qm9", n_jobs=n_jobs)
+    smiles = [m.smiles for m in rep.molecules if m.smiles is not None]
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(smiles, f)
+    os.replace(tmp, path)
+    return smiles
+
+
+def _smiles_pipeline_key() -> str:
+    try:
+        from rdkit import rdBase
+        return "rdkit" + rdBase.rdkitVersion.replace(".", "")
+    except Exception:  # pragma: no cover
+        return "nordkit"
