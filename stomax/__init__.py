@@ -1,2 +1,47 @@
-"""stomax: the DDPM / DDIM / StoMax sampler family for trained 3D molecule generators."""
+"""stomax: the DDPM / DDIM / StoMax sampler family for trained 3D molecule generators.
+
+>>> import stomax
+>>> s = stomax.sampler("stomax")                      # gamma = 0, SDE variance
+>>> x_s = s.step(x_t, eps_hat, mu_t, sigma_t, mu_s, sigma_s, noise)   # doctest: +SKIP
+>>> with stomax.use(model, "stomax"):                 # doctest: +SKIP
+...     molecules = model.sample(...)                 # upstream code, StoMax steps
+"""
+from __future__ import annotations
+
 __version__ = "0.1.0"
+
+from .errors import (AdapterError, NonFiniteError, PatchError, SamplerValueError, StomaxError,
+                     StomaxWarning, UnknownSamplerError)
+from .samplers import Coefficients, Sampler, SamplerSpec
+
+
+def sampler(name: str = "stomax", /, **params) -> Sampler:
+    """A sampler of the family by name: ``"default"`` (the model's native rule), ``"markov"``,
+    ``"ddim"``, ``"stomax"``, ``"interp"`` (``p_prime=`` or ``p_double_prime=``) or any name a
+    plugin registers.  Common parameters: ``var=`` ("sde", "posterior", "unigem"),
+    ``temperature=``, ``rng=`` ("global", "per_molecule"), ``seed=``.
+    """
+    from .plugins import sampler_specs
+
+    specs = sampler_specs()
+    if name not in specs:
+        raise UnknownSamplerError(f"unknown sampler {name!r}; known samplers: {', '.join(sorted(specs))}")
+    spec = specs[name]
+    unknown = sorted(set(params) - set(spec.params)) if spec.params else []
+    if unknown:
+        raise SamplerValueError(f"sampler {name!r} takes no parameter {', '.join(unknown)}; "
+                                f"its parameters are: {', '.join(spec.params)}")
+    return spec.factory(**params)
+
+
+def use(target, sampler="stomax", /, **params):
+    """Context manager: ``target``'s own sampling code uses ``sampler`` inside the block; the
+    original is restored on exit (also on an exception).  See :func:`stomax.patching.use`."""
+    from .patching import use as _use
+
+    return _use(target, sampler, **params)
+
+
+__all__ = ["sampler", "use", "Sampler", "SamplerSpec", "Coefficients", "StomaxError",
+           "SamplerValueError", "UnknownSamplerError", "AdapterError", "PatchError",
+           "NonFiniteError", "StomaxWarning", "__version__"]

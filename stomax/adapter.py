@@ -1,0 +1,99 @@
+"""The base class every adapter (one per upstream codebase) derives from.
+
+An adapter does three things:
+
+1. recognises its models (:meth:`Adapter.claims`),
+2. says which attributes to patch and builds their replacements (:meth:`Adapter.patch_points`),
+   used by :func:`stomax.use` in memory,
+3. for ``stomax patch / unpatch / status / run``, says how to recognise a checkout on disk and
+   where its code is (:attr:`module`, :attr:`module_file`, :attr:`patch_class`,
+   :meth:`verify_checkout`).
+
+It also implements the ``predict_eps`` and ``schedule`` hooks for the models it claims.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from .errors import PatchError
+
+
+@dataclass
+class PatchPoint:
+    """Replace ``owner.<attribute>`` while a sampler is active.
+
+    ``build(native, active)`` returns the replacement, a function ``(self, *args, **kwargs)``;
+    ``native`` is the original callable with the same signature and ``active()`` returns the
+    :class:`stomax.patching.ActivePatch` in force (sampler, counters) at call time.
+    """
+
+    owner: Any
+    attribute: str
+    build: Callable[[Callable, Callable[[], Any]], Callable]
+
+
+class Adapter:
+    """Subclass per upstream codebase.  Keep the module importable without the upstream code."""
+
+    #: short name used on the command line (``--repo NAME``) and in ``stomax adapters``
+    name: str = ""
+    summary: str = ""
+    #: dotted module, relative to the checkout root, holding the class to patch
+    module: str = ""
+    #: that module's file, relative to the checkout root
+    module_file: str = ""
+    #: name of the class in ``module`` whose methods are patched
+    patch_class: str = ""
+    #: source snippets that must be present in ``module_file`` for the patch to be valid
+    patch_markers: tuple[str, ...] = ()
+    #: relative paths that together identify a checkout of this codebase
+    checkout_markers: tuple[str, ...] = ()
+
+    # -------------------------------------------------------------- in-memory patching
+    def claims(self, target) -> bool:
+        """True if ``target`` (instance or class) is a model of this codebase."""
+        cls = target if isinstance(target, type) else type(target)
+        return any(c.__name__ == self.patch_class and c.__module__.endswith(self.module.rsplit(".", 1)[-1])
+                   for c in cls.__mro__)
+
+    def patch_points(self, target) -> list[PatchPoint]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def default_target(self):
+        """What ``stomax.use("<name>", ...)`` patches: the upstream class, imported from
+        ``sys.modules`` (the user's script has imported it)."""
+        import sys
+
+        for modname, mod in list(sys.modules.items()):
+            if modname == self.module or modname.endswith("." + self.module):
+                cls = getattr(mod, self.patch_class, None)
+                if cls is not None:
+                    return cls
+        raise PatchError(f"adapter {self.name!r}: module {self.module!r} is not imported yet; "
+                         f"import it first or pass the {self.patch_class} class or instance")
+
+    # ---------------------------------------------------------------- on-disk patching
+    def verify_checkout(self, path: Path) -> Path:
+        """Check ``path`` is a checkout of this codebase with the patch point intact."""
+        path = Path(path).expanduser().resolve()
+        if not path.is_dir():
+            raise PatchError(f"{path} is not a directory")
+        missing = [m for m in self.checkout_markers if not (path / m).exists()]
+        if missing:
+            raise PatchError(f"{path} does not look like a {self.name} checkout "
+                             f"(missing {', '.join(missing)}); pass the repository root with --path")
+        src = (path / self.module_file).read_text(encoding="utf-8", errors="replace")
+        gone = [m for m in self.patch_markers if m not in src]
+        if gone:
+            raise PatchError(f"{path / self.module_file} no longer contains {gone!r}: the upstream "
+                             f"code changed and the {self.name} adapter cannot patch it safely")
+        return path
+
+    def prepare_runtime(self) -> None:
+        """Called before the upstream module is imported in a patched process (e.g. CPU
+        workarounds).  Default: nothing."""
+
+    def __repr__(self) -> str:
+        return f"<stomax adapter {self.name}>"

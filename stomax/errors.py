@@ -1,0 +1,32 @@
+"""Exceptions and warnings stomax raises.  Each message names the bad value and the fix."""
+
+
+class StomaxError(Exception):
+    """Base class of every stomax error."""
+
+
+class SamplerValueError(StomaxError, ValueError):
+    """A sampler parameter, schedule value or time grid is out of range."""
+
+
+class UnknownSamplerError(StomaxError, KeyError):
+    """No loaded plugin provides a sampler of that name."""
+
+    def __str__(self) -> str:  # KeyError quotes its message; keep it readable
+        return str(self.args[0]) if self.args else ""
+
+
+class AdapterError(StomaxError):
+    """No adapter claims a target, or an adapter cannot patch it."""
+
+
+class PatchError(StomaxError):
+    """Patching or unpatching an upstream checkout failed; the checkout is left untouched."""
+
+
+class NonFiniteError(StomaxError, FloatingPointError):
+    """A network output or sample is NaN or infinite."""
+
+
+class StomaxWarning(UserWarning):
+    """A legal but questionable choice (e.g. StoMax with the posterior variance)."""

@@ -1,0 +1,185 @@
+"""The sampler family, as pure tensor functions.  This is the one file with the StoMax update.
+
+Forward process ``x_t = mu_t x0 + sigma_t eps``.  One reverse step from ``t`` to a less noisy
+``s`` (paper "Revisiting Sampling Strategies for Molecular Generation", Sec. 2.2-2.3)::
+
+    x0_hat = (x_t - sigma_t eps_hat) / mu_t
+    x_s    = mu_s x0_hat + gamma eps_hat + sqrt(var) z
+
+which equals the paper's ``x_s = (mu_s/mu_t) x_t - ((mu_s/mu_t) sigma_t - gamma) eps_hat + sqrt(var) z``.
+The x0-form stays finite where ``mu_t -> 0`` (the start of a Bayesian flow network), where the
+caller passes ``x0_hat`` directly.
+
+Mean rules (``gamma``):
+
+==================  ==============================================  =======================
+name                gamma                                           paper setting
+==================  ==============================================  =======================
+``markov``          ``mu_t sigma_s^2 / (mu_s sigma_t)``             DDPM / BFN native
+``ddim``            ``sigma_s``                                     deterministic (DDIM)
+``stomax``          ``0``                                           maximally stochastic
+``p_prime``         ``p' * gamma_markov``                           StoMax <-> Markov
+``p_double_prime``  ``p'' gamma_markov + (1 - p'') sigma_s``        Markov <-> DDIM
+==================  ==============================================  =======================
+
+Variance rules (``var``), all multiplied by a temperature factor:
+
+* ``sde``: ``2 sigma_t (sigma_s - gamma)`` -- the exact discrete reverse SDE (paper default).
+* ``posterior``: ``sigma_s^2 - gamma^2`` -- marginal-consistent (DDIM-style); with ``markov``
+  this is exactly the DDPM / EDM / GeoBFN native posterior variance.
+* ``unigem``: ``2 sigma_t sigma_s`` -- UniGEM's ``--optimal_sampling`` approximation of the
+  StoMax ``sde`` variance (its code draws ``sqrt(2 sigma_t sigma_s) z``).
+
+Every function here takes and returns tensors (or Python floats broadcast against them) and
+does nothing else: no masks, no projections, no randomness.
+"""
+from __future__ import annotations
+
+from typing import Callable, Union
+
+import torch
+
+from .errors import SamplerValueError
+
+Number = Union[float, torch.Tensor]
+
+#: relative tolerance under which ``var < 0`` or ``gamma > sigma_s`` is taken as round-off
+ROUNDOFF = 1e-5
+
+
+def _t(x: Number, like: torch.Tensor | None = None) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        return x
+    dtype = like.dtype if like is not None and like.is_floating_point() else torch.float64
+    device = like.device if like is not None else None
+    return torch.as_tensor(x, dtype=dtype, device=device)
+
+
+# --------------------------------------------------------------------------- mean rules (gamma)
+
+def gamma_markov(mu_t: Number, sigma_t: Number, mu_s: Number, sigma_s: Number) -> torch.Tensor:
+    """DDPM / BFN native: ``mu_t sigma_s^2 / (mu_s sigma_t)``.
+
+    At ``mu_t = sigma_t = 0`` (the BFN prior) the limit is 0, which is returned.
+    """
+    mu_t, sigma_t, mu_s, sigma_s = (_t(v) for v in (mu_t, sigma_t, mu_s, sigma_s))
+    num = mu_t * sigma_s**2
+    den = mu_s * sigma_t
+    safe = torch.where(den == 0, torch.ones_like(den), den)
+    return torch.where(num == 0, torch.zeros_like(num * safe), num / safe)
+
+
+def gamma_ddim(mu_t: Number, sigma_t: Number, mu_s: Number, sigma_s: Number) -> torch.Tensor:
+    """Deterministic (DDIM): ``sigma_s``."""
+    return _t(sigma_s) * torch.ones_like(_t(mu_t))
+
+
+def gamma_stomax(mu_t: Number, sigma_t: Number, mu_s: Number, sigma_s: Number) -> torch.Tensor:
+    """Maximally stochastic (StoMax): ``0``."""
+    return torch.zeros_like(_t(sigma_s) * _t(mu_t))
+
+
+def gamma_p_prime(p_prime: float) -> Callable[..., torch.Tensor]:
+    """StoMax <-> Markov: ``p' * gamma_markov`` (p' = 0 is StoMax, p' = 1 is Markov)."""
+    check_unit_interval("p_prime", p_prime)
+
+    def rule(mu_t, sigma_t, mu_s, sigma_s):
+        return p_prime * gamma_markov(mu_t, sigma_t, mu_s, sigma_s)
+
+    return rule
+
+
+def gamma_p_double_prime(p_double_prime: float) -> Callable[..., torch.Tensor]:
+    """Markov <-> DDIM: ``p'' gamma_markov + (1 - p'') sigma_s`` (p'' = 1 Markov, 0 DDIM)."""
+    check_unit_interval("p_double_prime", p_double_prime)
+
+    def rule(mu_t, sigma_t, mu_s, sigma_s):
+        g_m = gamma_markov(mu_t, sigma_t, mu_s, sigma_s)
+        return p_double_prime * g_m + (1.0 - p_double_prime) * _t(sigma_s)
+
+    return rule
+
+
+# ------------------------------------------------------------------------ variance rules (var)
+
+def var_sde(sigma_t: Number, sigma_s: Number, gamma: Number) -> torch.Tensor:
+    """Exact discrete reverse SDE (paper Eq. 8): ``2 sigma_t (sigma_s - gamma)``."""
+    return 2.0 * _t(sigma_t) * (_t(sigma_s) - _t(gamma))
+
+
+def var_posterior(sigma_t: Number, sigma_s: Number, gamma: Number) -> torch.Tensor:
+    """Marginal-consistent (DDIM-style): ``sigma_s^2 - gamma^2``."""
+    return _t(sigma_s) ** 2 - _t(gamma) ** 2
+
+
+def var_unigem(sigma_t: Number, sigma_s: Number, gamma: Number) -> torch.Tensor:
+    """UniGEM ``--optimal_sampling`` approximation: ``2 sigma_t sigma_s`` (ignores gamma)."""
+    return 2.0 * _t(sigma_t) * _t(sigma_s) * torch.ones_like(_t(gamma))
+
+
+VARIANCE_RULES: dict[str, Callable[..., torch.Tensor]] = {
+    "sde": var_sde,
+    "posterior": var_posterior,
+    "unigem": var_unigem,
+}
+
+
+# ------------------------------------------------------------------------------- checks
+
+def check_unit_interval(name: str, value: float) -> None:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise SamplerValueError(f"{name} must be a number in [0, 1], got {value!r}") from None
+    if not (0.0 <= v <= 1.0):
+        raise SamplerValueError(f"{name} must lie in [0, 1], got {value!r}")
+
+
+def check_gamma(gamma: torch.Tensor, sigma_s: Number) -> torch.Tensor:
+    """Enforce ``0 <= gamma <= sigma_s``: clamp round-off, reject real violations."""
+    sigma_s = _t(sigma_s, gamma)
+    tol = ROUNDOFF * torch.clamp(sigma_s.abs(), min=1e-12)
+    if torch.isnan(gamma).any():
+        raise SamplerValueError("gamma is NaN: the schedule values mu/sigma are not finite or mu_s = 0")
+    if bool((gamma < -tol).any()) or bool((gamma > sigma_s + tol).any()):
+        bad = gamma.flatten()[0].item() if gamma.numel() else float("nan")
+        raise SamplerValueError(
+            f"gamma must satisfy 0 <= gamma <= sigma_s, got gamma={bad:.6g}, "
+            f"sigma_s={sigma_s.flatten()[0].item():.6g}: the signal-to-noise ratio mu/sigma "
+            "must increase from t to s (is the time grid reversed?)")
+    return torch.minimum(torch.clamp(gamma, min=0.0), sigma_s.expand_as(gamma) if sigma_s.dim() else sigma_s)
+
+
+def check_variance(var: torch.Tensor, sigma_s: Number, sigma_t: Number) -> torch.Tensor:
+    """Enforce ``var >= 0``: clamp tiny negative round-off, reject real violations."""
+    scale = torch.clamp(_t(sigma_s, var) ** 2 + _t(sigma_t, var) ** 2, min=1e-12)
+    if torch.isnan(var).any():
+        raise SamplerValueError("the step variance is NaN: check the schedule values")
+    if bool((var < -ROUNDOFF * scale).any()):
+        raise SamplerValueError(
+            f"the step variance is negative ({var.min().item():.6g}): gamma exceeds what the "
+            "chosen variance rule allows")
+    return torch.clamp(var, min=0.0)
+
+
+# ------------------------------------------------------------------------------- the step
+
+def x0_from_eps(x_t: torch.Tensor, eps_hat: torch.Tensor, mu_t: Number, sigma_t: Number) -> torch.Tensor:
+    """``x0_hat = (x_t - sigma_t eps_hat) / mu_t``."""
+    return (x_t - _t(sigma_t, x_t) * eps_hat) / _t(mu_t, x_t)
+
+
+def family_step(
+    x0_hat: torch.Tensor,
+    eps_hat: torch.Tensor,
+    mu_s: Number,
+    gamma: Number,
+    var: Number,
+    noise: torch.Tensor | None,
+) -> torch.Tensor:
+    """The update in x0-form: ``x_s = mu_s x0_hat + gamma eps_hat + sqrt(var) z``."""
+    x_s = _t(mu_s, x0_hat) * x0_hat + _t(gamma, x0_hat) * eps_hat
+    var = _t(var, x0_hat)
+    if noise is not None and bool((var > 0).any()):
+        x_s = x_s + torch.sqrt(var) * noise
+    return x_s

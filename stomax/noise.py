@@ -1,0 +1,94 @@
+"""Where each step's noise comes from, and the zero-centre-of-mass projection.
+
+* :class:`GlobalNoise` draws from the global torch RNG, in the order the caller asks, so an
+  adapter that asks in the upstream order reproduces the native sampler bit for bit.
+* :class:`PerMoleculeNoise` gives every molecule its own generator seeded from
+  ``(run seed, molecule index)`` and draws only its real atoms: a molecule's noise does not
+  depend on batch size, batch order, padding or the number of workers.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import torch
+
+
+def as_mask(node_mask: torch.Tensor | None, x: torch.Tensor) -> torch.Tensor | None:
+    """``node_mask`` as a (B, N, 1) tensor of ``x``'s dtype (accepts (B, N) or (B, N, 1))."""
+    if node_mask is None:
+        return None
+    m = node_mask
+    if m.dim() == x.dim() - 1:
+        m = m.unsqueeze(-1)
+    return m.to(dtype=x.dtype)
+
+
+def remove_mean(x: torch.Tensor, node_mask: torch.Tensor | None = None, n_dims: int | None = None) -> torch.Tensor:
+    """Project the first ``n_dims`` channels (default all) of (B, N, D) ``x`` to zero centre of
+    mass over the real atoms; other channels are returned unchanged."""
+    n_dims = x.shape[-1] if n_dims is None else n_dims
+    if n_dims == 0:
+        return x
+    pos = x[..., :n_dims]
+    m = as_mask(node_mask, x)
+    if m is None:
+        pos = pos - pos.mean(dim=-2, keepdim=True)
+    else:
+        n = m.sum(dim=-2, keepdim=True).clamp(min=1)
+        pos = (pos - (pos * m).sum(dim=-2, keepdim=True) / n) * m
+    if n_dims == x.shape[-1]:
+        return pos
+    return torch.cat([pos, x[..., n_dims:]], dim=-1)
+
+
+def molecule_seed(run_seed: int, index: int) -> int:
+    """A 63-bit seed for molecule ``index`` of a run seeded ``run_seed`` (SeedSequence hash)."""
+    state = np.random.SeedSequence([int(run_seed) & 0xFFFFFFFF, int(index) & 0xFFFFFFFF,
+                                    int(index) >> 32]).generate_state(2, dtype=np.uint32)
+    return int((int(state[0]) << 31) ^ int(state[1])) & ((1 << 63) - 1)
+
+
+class GlobalNoise:
+    """Standard normal noise from the global torch RNG, masked and CoM-projected."""
+
+    def __call__(self, like: torch.Tensor, node_mask=None, n_com_dims: int = 3) -> torch.Tensor:
+        z = torch.randn(like.shape, dtype=like.dtype, device=like.device)
+        m = as_mask(node_mask, like)
+        if m is not None:
+            z = z * m
+        return remove_mean(z, node_mask, n_com_dims)
+
+
+class PerMoleculeNoise:
+    """Per-molecule generators: row ``b`` of every draw comes from molecule ``indices[b]``."""
+
+    def __init__(self, run_seed: int, indices: Sequence[int]):
+        self.run_seed = int(run_seed)
+        self.indices = [int(i) for i in indices]
+        self.generators = []
+        for i in self.indices:
+            g = torch.Generator(device="cpu")
+            g.manual_seed(molecule_seed(self.run_seed, i))
+            self.generators.append(g)
+
+    def __call__(self, like: torch.Tensor, node_mask=None, n_com_dims: int = 3) -> torch.Tensor:
+        if like.shape[0] != len(self.generators):
+            raise ValueError(f"noise for {like.shape[0]} molecules requested, "
+                             f"but this source holds {len(self.generators)}")
+        out = torch.zeros(like.shape, dtype=like.dtype)
+        m = as_mask(node_mask, like)
+        counts = ([like.shape[-2]] * like.shape[0] if m is None
+                  else m[..., 0].sum(dim=-1).round().to(torch.long).tolist())
+        if m is not None:
+            # real atoms must come first (padding at the end), as in every upstream codebase
+            first = m[..., 0]
+            expect = torch.arange(like.shape[-2]).unsqueeze(0) < torch.tensor(counts).unsqueeze(1)
+            if not torch.equal(first.bool(), expect):
+                raise ValueError("per-molecule noise needs node masks with the real atoms first")
+        rest = like.shape[-1:] if like.dim() == 3 else like.shape[2:]
+        for b, (g, n) in enumerate(zip(self.generators, counts)):
+            if n:
+                out[b, :n] = torch.randn((n, *rest), generator=g, dtype=like.dtype)
+        out = out.to(like.device)
+        return remove_mean(out, node_mask, n_com_dims)
