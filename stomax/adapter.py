@@ -91,6 +91,27 @@ class Adapter:
                              f"code changed and the {self.name} adapter cannot patch it safely")
         return path
 
+    # ------------------------------------------------------------ benchmarking (bench)
+    def load_model(self, model_path=None, checkout=None, device: str = "cpu"):
+        """Load a trained model: ``model_path`` is the upstream output/model directory (or the
+        embedded weights when None), ``checkout`` the upstream repository root."""
+        raise NotImplementedError(f"adapter {self.name!r} cannot load models for `stomax bench`")
+
+    def sample_molecules(self, model, n_samples: int, sampler, *, n_steps: int | None = None,
+                         seed: int = 0, first_index: int = 0, batch_size: int = 100,
+                         progress=None) -> dict:
+        """Sample ``n_samples`` molecules with ``sampler``; molecule ``i`` of the call is global
+        molecule ``first_index + i`` (per-molecule seeds).  Returns numpy arrays
+        ``positions`` (M, N, 3) float32 Angstrom, ``atom_types`` (M, N) int64 (indices into the
+        dataset's atom decoder), ``node_mask`` (M, N) bool, optionally ``charges``.
+        ``progress(k)`` is called with the number of molecules finished, when given."""
+        raise NotImplementedError(f"adapter {self.name!r} cannot sample for `stomax bench`")
+
+    def describe_model(self, model) -> dict:
+        """What a benchmark manifest records about ``model``: e.g. ``checkpoint_sha256``,
+        ``upstream_commit``, ``dataset`` ("qm9" or "geom")."""
+        return {}
+
     def prepare_runtime(self) -> None:
         """Called before the upstream module is imported in a patched process (e.g. CPU
         workarounds).  Default: nothing."""
