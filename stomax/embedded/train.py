@@ -1,0 +1,259 @@
+"""Train the embedded default model on QM9 (EDM parameterisation, eps-prediction, polynomial_2).
+
+    python -m stomax.embedded.train --out /work/runs/embedded            # start or resume
+    python -m stomax.embedded.train --out DIR --init stomax/embedded/weights/qm9_small.pt
+                                                                          # warm start from
+                                                                          # the shipped EMA weights
+
+Resumes from ``DIR/ckpt.pt`` when present (model, EMA, optimiser, RNG and data-order state, step
+and cumulative wall time).  Logs ``DIR/loss.csv`` (step, wall seconds, mean loss of the last
+``--log-every`` steps, learning rate), saves ``DIR/ckpt.pt`` atomically every ``--ckpt-minutes``
+and a weights-only EMA snapshot ``DIR/ema_step{N}.pt`` every ``--snapshot-minutes``.
+Stops cleanly (with a checkpoint) on SIGTERM/SIGINT, at ``--max-steps`` or at ``--stop-at``
+(UTC ``HH:MM`` or a unix time).
+
+Data: ``stomax.data.qm9.load_split('train')`` (EDM's 100k split).  Batches hold molecules with
+the same atom count (bucketed by size, shuffled per epoch), so no padding is computed.
+Loss (EDM's l2 training loss): t ~ U{0..T}, z = mu_t [x, h] + sigma_t eps with eps_x in the
+zero-CoM subspace, per-molecule squared error divided by N (3 + F), averaged over the batch.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import csv
+import datetime as _dt
+import json
+import math
+import os
+import platform
+import signal
+import sys
+import time
+
+import numpy as np
+import torch
+
+from .model import EGNNDynamics, count_parameters, remove_mean
+from .schedule import Schedule
+
+NUM_CLASSES = 5          # H C N O F
+CHARGES = np.array([1, 6, 7, 8, 9])
+NORM_ONEHOT = 4.0        # EDM normalize_factors [1, 4, 10]
+NORM_CHARGE = 10.0
+
+
+def features(atom_types: torch.Tensor, charges: torch.Tensor) -> torch.Tensor:
+    """(B, N) ints -> (B, N, 6): one-hot / 4 and atomic number / 10 (EDM input normalisation)."""
+    oh = torch.nn.functional.one_hot(atom_types.long().clamp(min=0), NUM_CLASSES).float()
+    return torch.cat([oh / NORM_ONEHOT, charges.float().unsqueeze(-1) / NORM_CHARGE], dim=-1)
+
+
+def load_buckets():
+    """QM9 train split grouped by atom count: {n: (pos (M,n,3) f32 zero-CoM, types, charges)}."""
+    from stomax.data.qm9 import load_split
+    d = load_split("train")
+    pos, types, ch, mask = d["positions"], d["atom_types"], d["charges"], d["node_mask"].astype(bool)
+    n_atoms = mask.sum(1)
+    buckets = {}
+    for n in np.unique(n_atoms):
+        idx = np.nonzero(n_atoms == n)[0]
+        m = mask[idx]
+        # real atoms first in each row (gather in case padding is interleaved)
+        order = np.argsort(~m, axis=1, kind="stable")[:, :n]
+        p = np.take_along_axis(pos[idx], order[..., None], axis=1).astype(np.float32)
+        p = p - p.mean(1, keepdims=True)
+        ty = np.take_along_axis(types[idx], order, axis=1).astype(np.int64)
+        c = np.take_along_axis(ch[idx], order, axis=1).astype(np.int64)
+        assert (c > 0).all() and (CHARGES[ty] == c).all()
+        buckets[int(n)] = (torch.from_numpy(p), torch.from_numpy(ty), torch.from_numpy(c))
+    return buckets
+
+
+def epoch_batches(buckets, batch_size, seed, epoch):
+    rng = np.random.default_rng([seed, epoch])
+    batches = []
+    for n in sorted(buckets):
+        m = buckets[n][0].shape[0]
+        perm = rng.permutation(m)
+        for i in range(0, m, batch_size):
+            batches.append((n, perm[i:i + batch_size]))
+    order = rng.permutation(len(batches))
+    return [batches[i] for i in order]
+
+
+def lr_at(step, args):
+    if step < args.warmup:
+        return args.lr * (step + 1) / args.warmup
+    if step >= args.decay_steps:
+        return args.min_lr
+    p = (step - args.warmup) / max(1, args.decay_steps - args.warmup)
+    return args.min_lr + 0.5 * (args.lr - args.min_lr) * (1 + math.cos(math.pi * p))
+
+
+def diffusion_loss(model, sched, x, h, gen):
+    """EDM l2 loss on one same-size batch. x (B,n,3) zero-CoM, h (B,n,F)."""
+    B, n, _ = x.shape
+    nm = torch.ones(B, n, dtype=torch.bool)
+    t = torch.randint(0, sched.T + 1, (B,), generator=gen)
+    mu, sigma = sched.at(t)
+    mu, sigma = mu.view(B, 1, 1), sigma.view(B, 1, 1)
+    ex = remove_mean(torch.randn(B, n, 3, generator=gen), nm)
+    eh = torch.randn(B, n, h.shape[-1], generator=gen)
+    px, ph = model(mu * x + sigma * ex, mu * h + sigma * eh, t.float() / sched.T, nm)
+    err = ((px - ex) ** 2).sum((1, 2)) + ((ph - eh) ** 2).sum((1, 2))
+    return (err / (n * (3 + h.shape[-1]))).mean()
+
+
+def _atomic_torch_save(obj, path):
+    tmp = path + ".tmp%d" % os.getpid()
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _parse_stop(s):
+    if not s:
+        return None
+    if ":" in s:
+        hh, mm = s.split(":")
+        now = _dt.datetime.now(_dt.timezone.utc)
+        tgt = now.replace(hour=int(hh), minute=int(mm), second=0, microsecond=0)
+        if tgt < now:
+            tgt += _dt.timedelta(days=1)
+        return tgt.timestamp()
+    return float(s)
+
+
+def build_parser():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True, help="run directory (checkpoints, loss.csv)")
+    p.add_argument("--hidden", type=int, default=128)
+    p.add_argument("--layers", type=int, default=4)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--min-lr", type=float, default=1e-4)
+    p.add_argument("--warmup", type=int, default=500)
+    p.add_argument("--decay-steps", type=int, default=16000, help="cosine decay lr -> min-lr by this step")
+    p.add_argument("--ema", type=float, default=0.999)
+    p.add_argument("--T", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--max-steps", type=int, default=10 ** 9)
+    p.add_argument("--stop-at", default=None, help="UTC HH:MM or unix time to stop cleanly")
+    p.add_argument("--log-every", type=int, default=50)
+    p.add_argument("--ckpt-minutes", type=float, default=4.0)
+    p.add_argument("--snapshot-minutes", type=float, default=20.0)
+    p.add_argument("--init", default=None, help="weights-only state dict to start from (fresh run only)")
+    return p
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    torch.set_num_threads(args.threads)
+    os.makedirs(args.out, exist_ok=True)
+    ckpt_path = os.path.join(args.out, "ckpt.pt")
+    stop_time = _parse_stop(args.stop_at)
+
+    sched = Schedule(args.T)
+    model = EGNNDynamics(in_node_nf=NUM_CLASSES + 1, hidden=args.hidden, n_layers=args.layers)
+    ema = EGNNDynamics(in_node_nf=NUM_CLASSES + 1, hidden=args.hidden, n_layers=args.layers)
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr, amsgrad=True, weight_decay=1e-12)
+    gen = torch.Generator().manual_seed(args.seed)
+    step, wall, epoch, pos_in_epoch = 0, 0.0, 0, 0
+    if os.path.exists(ckpt_path):
+        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        model.load_state_dict(ck["model"]); ema.load_state_dict(ck["ema"])
+        opt.load_state_dict(ck["opt"]); gen.set_state(ck["gen"])
+        step, wall, epoch, pos_in_epoch = ck["step"], ck["wall"], ck["epoch"], ck["pos_in_epoch"]
+        print(f"resumed from {ckpt_path}: step {step}, wall {wall:.0f}s", flush=True)
+    else:
+        if args.init:
+            sd = torch.load(args.init, map_location="cpu", weights_only=True)
+            model.load_state_dict(sd)
+            print(f"initialised from {args.init}", flush=True)
+        ema.load_state_dict(model.state_dict())
+    for p_ in ema.parameters():
+        p_.requires_grad_(False)
+    n_params = count_parameters(model)
+    with open(os.path.join(args.out, "config.json"), "w") as f:
+        json.dump(dict(model=model.config, n_params=n_params, args=vars(args),
+                       hardware=f"{platform.processor() or platform.machine()}, "
+                                f"{args.threads} CPU thread(s), torch {torch.__version__}"), f, indent=1)
+    print(f"model {model.config} params {n_params}", flush=True)
+
+    buckets = load_buckets()
+    print("data: %d molecules in %d size buckets" % (sum(b[0].shape[0] for b in buckets.values()), len(buckets)), flush=True)
+
+    loss_csv = os.path.join(args.out, "loss.csv")
+    new_csv = not os.path.exists(loss_csv)
+    fcsv = open(loss_csv, "a", newline="")
+    w = csv.writer(fcsv)
+    if new_csv:
+        w.writerow(["step", "wall_s", "loss", "lr"])
+
+    stop = {"flag": False}
+
+    def _sig(signum, frame):
+        stop["flag"] = True
+    signal.signal(signal.SIGTERM, _sig)
+    signal.signal(signal.SIGINT, _sig)
+
+    def save():
+        _atomic_torch_save(dict(model=model.state_dict(), ema=ema.state_dict(), opt=opt.state_dict(),
+                                gen=gen.get_state(), step=step, wall=wall, epoch=epoch,
+                                pos_in_epoch=pos_in_epoch, config=model.config, args=vars(args)),
+                           ckpt_path)
+        _atomic_torch_save(ema.state_dict(), os.path.join(args.out, "ema_latest.pt"))
+        with open(os.path.join(args.out, "ema_latest.json"), "w") as f:
+            json.dump(dict(step=step, wall_s=wall, epoch=epoch), f)
+
+    batches = epoch_batches(buckets, args.batch_size, args.seed, epoch)
+    recent = collections.deque(maxlen=args.log_every)
+    gnorms = collections.deque(maxlen=50)
+    last_ckpt = last_snap = time.time()
+    t_prev = time.time()
+    while not stop["flag"] and step < args.max_steps and (stop_time is None or time.time() < stop_time):
+        if pos_in_epoch >= len(batches):
+            epoch += 1; pos_in_epoch = 0
+            batches = epoch_batches(buckets, args.batch_size, args.seed, epoch)
+        n, idx = batches[pos_in_epoch]
+        pos_in_epoch += 1
+        P, Ty, Ch = buckets[n]
+        idx_t = torch.from_numpy(idx)
+        x, h = P[idx_t], features(Ty[idx_t], Ch[idx_t])
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, args)
+        loss = diffusion_loss(model, sched, x, h, gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        # adaptive clipping in EDM's spirit: 1.5 x mean + 2 x std of recent gradient norms
+        max_norm = (1.5 * np.mean(gnorms) + 2 * np.std(gnorms)) if len(gnorms) >= 10 else 1e3
+        gn = float(torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm))
+        gnorms.append(min(gn, max_norm))
+        if math.isfinite(gn):
+            opt.step()
+        with torch.no_grad():
+            for pe, pm in zip(ema.parameters(), model.parameters()):
+                pe.mul_(args.ema).add_(pm, alpha=1 - args.ema)
+        step += 1
+        now = time.time()
+        wall += now - t_prev
+        t_prev = now
+        recent.append(loss.item())
+        if step % args.log_every == 0:
+            w.writerow([step, f"{wall:.1f}", f"{np.mean(recent):.5f}", f"{lr_at(step, args):.2e}"])
+            fcsv.flush()
+            print(f"step {step} epoch {epoch} wall {wall:.0f}s loss {np.mean(recent):.4f} gn {gn:.2f}", flush=True)
+        if now - last_ckpt > 60 * args.ckpt_minutes:
+            save(); last_ckpt = now
+        if now - last_snap > 60 * args.snapshot_minutes:
+            _atomic_torch_save(ema.state_dict(), os.path.join(args.out, f"ema_step{step}.pt"))
+            last_snap = now
+    save()
+    _atomic_torch_save(ema.state_dict(), os.path.join(args.out, f"ema_step{step}.pt"))
+    fcsv.close()
+    print(f"stopped at step {step}, wall {wall:.0f}s", flush=True)
+
+
+if __name__ == "__main__":
+    main()
