@@ -50,6 +50,8 @@ class Adapter:
     patch_markers: tuple[str, ...] = ()
     #: relative paths that together identify a checkout of this codebase
     checkout_markers: tuple[str, ...] = ()
+    #: adapter options accepted in ``use(..., options={...})`` and ``--param``: name -> description
+    options: dict = {}
 
     # -------------------------------------------------------------- in-memory patching
     def claims(self, target) -> bool:

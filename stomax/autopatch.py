@@ -1,0 +1,108 @@
+"""Runs inside an upstream process patched by ``stomax patch`` or ``stomax run``.
+
+``activate(globals())`` is what the marked line in a patched module calls; it reads the
+settings (``$STOMAX_PATCH`` from ``stomax run``, else ``.stomax-patch/state.json`` in the
+checkout) and enters :func:`stomax.use` on the adapter's class for the rest of the process.
+"""
+from __future__ import annotations
+
+import importlib.abc
+import importlib.util
+import json
+import os
+import sys
+from pathlib import Path
+
+_ACTIVE: list = []  # entered use() contexts, kept alive for the life of the process
+
+
+def _find_config(module_file: str | None) -> dict | None:
+    env = os.environ.get("STOMAX_PATCH")
+    if env:
+        return json.loads(env)
+    if not module_file:
+        return None
+    from .checkout import STATE_DIR, STATE_FILE
+
+    for parent in Path(module_file).resolve().parents:
+        f = parent / STATE_DIR / STATE_FILE
+        if f.is_file():
+            return json.loads(f.read_text())["config"]
+    return None
+
+
+def activate(module_globals: dict) -> None:
+    """Patch the adapter's class defined in ``module_globals`` with the configured sampler."""
+    config = _find_config(module_globals.get("__file__"))
+    if config is None:
+        print("stomax: patch line found but no settings (.stomax-patch/state.json); "
+              "running the native sampler", file=sys.stderr)
+        return
+    import stomax
+    from .plugins import get_adapter
+
+    adapter = get_adapter(config["repo"])
+    adapter.prepare_runtime()
+    cls = module_globals.get(adapter.patch_class)
+    if cls is None:
+        raise RuntimeError(f"stomax: {module_globals.get('__name__')} defines no {adapter.patch_class}")
+    cm = stomax.use(cls, config["sampler"], **config.get("params", {}),
+                    options=config.get("options", {}))
+    cm.__enter__()
+    _ACTIVE.append(cm)
+    if not os.environ.get("STOMAX_QUIET"):
+        print(f"stomax: {adapter.name} {adapter.patch_class} samples with {config['label']}"
+              + (f" options={config['options']}" if config.get("options") else ""), file=sys.stderr)
+
+
+class _PatchOnImport(importlib.abc.MetaPathFinder):
+    """Calls :func:`activate` right after the adapter's module has been executed."""
+
+    def __init__(self, module: str):
+        self.module = module
+
+    def find_spec(self, fullname, path=None, target=None):
+        if fullname != self.module and not fullname.endswith("." + self.module):
+            return None
+        for finder in sys.meta_path:
+            if finder is self or not hasattr(finder, "find_spec"):
+                continue
+            spec = finder.find_spec(fullname, path, target)
+            if spec is not None and spec.loader is not None:
+                loader = spec.loader
+                original_exec = loader.exec_module
+
+                def exec_module(module, _orig=original_exec):
+                    _orig(module)
+                    activate(vars(module))
+
+                loader.exec_module = exec_module
+                return spec
+        return None
+
+
+def install_import_hook() -> None:
+    config = _find_config(None)
+    if config is None:
+        return
+    from .plugins import get_adapter
+
+    adapter = get_adapter(config["repo"])
+    sys.meta_path.insert(0, _PatchOnImport(adapter.module))
+
+
+def chain_sitecustomize(our_file: str) -> None:
+    """Import the next ``sitecustomize`` on ``sys.path`` (ours shadows it)."""
+    ours = str(Path(our_file).resolve().parent)
+    for entry in sys.path:
+        try:
+            if not entry or str(Path(entry).resolve()) == ours:
+                continue
+        except OSError:
+            continue
+        candidate = Path(entry) / "sitecustomize.py"
+        if candidate.is_file():
+            spec = importlib.util.spec_from_file_location("_stomax_chained_sitecustomize", candidate)
+            if spec and spec.loader:
+                spec.loader.exec_module(importlib.util.module_from_spec(spec))
+            return
