@@ -1,0 +1,161 @@
+"""RDKit part of the evaluator (validity / SMILES), run in worker processes.
+
+Molecules are passed as flat arrays (atom symbols by index, bonds as
+(i, j, order) rows with i > j in row-major order, which is the order EDM adds
+them in) so that chunks are cheap to ship to workers.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+_BT = None
+_SHARED = None  # set by the parent before forking workers
+
+
+def _init():
+    global _BT
+    if _BT is None:
+        from rdkit import Chem, RDLogger
+
+        RDLogger.DisableLog("rdApp.*")
+        _BT = {1: Chem.BondType.SINGLE, 2: Chem.BondType.DOUBLE,
+               3: Chem.BondType.TRIPLE, 4: Chem.BondType.AROMATIC}
+    return _BT
+
+
+def _sanitize_smiles(mol):
+    """EDM's ``mol2smiles``: sanitize in place, SMILES or (None, error)."""
+    from rdkit import Chem
+
+    try:
+        Chem.SanitizeMol(mol)
+    except ValueError as e:  # RDKit's sanitization errors derive from ValueError
+        return None, str(e) or type(e).__name__
+    return Chem.MolToSmiles(mol), None
+
+
+def _revisited_stable_atoms(mol, symbols, bonds, formal_charges):
+    """Charge- and aromatic-aware atom stability (opt-in "revisited" protocol).
+
+    Bond orders are the EDM ones; a ring bond whose length lies in the
+    aromatic band counts 1 and the atom may receive at most one extra pi bond
+    from its aromatic bonds (a Kekule structure), i.e. valence in
+    {v + a, v + a + 1} where v sums the other bonds and a counts aromatic ones.
+    Allowed valences depend on the formal charge.
+    """
+    from rdkit import Chem
+    from .tables import ALLOWED_VALENCE_CHARGED
+
+    n = len(symbols)
+    try:
+        m2 = Chem.Mol(mol)
+        m2.UpdatePropertyCache(strict=False)
+        Chem.FastFindRings(m2)
+        ri = m2.GetRingInfo()
+        in_ring = [ri.NumBondRings(k) > 0 for k in range(len(bonds))]
+    except Exception:
+        in_ring = [False] * len(bonds)
+    v = [0] * n
+    a = [0] * n
+    for k, (i, j, o, ar) in enumerate(bonds):
+        i, j = int(i), int(j)
+        if ar and in_ring[k]:
+            a[i] += 1
+            a[j] += 1
+        else:
+            v[i] += int(o)
+            v[j] += int(o)
+    count = 0
+    for k in range(n):
+        q = 0 if formal_charges is None else int(formal_charges[k])
+        allowed = ALLOWED_VALENCE_CHARGED.get((symbols[k], q), ())
+        opts = (v[k] + a[k], v[k] + a[k] + 1) if a[k] else (v[k],)
+        count += any(x in allowed for x in opts)
+    return count
+
+
+def score_one(symbols, bonds, protocol="edm", formal_charges=None):
+    """-> (valid, smiles, full_smiles, n_fragments, reason, revisited_n_stable|None)."""
+    from rdkit import Chem
+
+    bt = _init()
+    rev = None
+    try:
+        mol = Chem.RWMol()
+        for k, s in enumerate(symbols):
+            a = Chem.Atom(s)
+            if formal_charges is not None and formal_charges[k]:
+                a.SetFormalCharge(int(formal_charges[k]))
+            mol.AddAtom(a)
+        for b in bonds:
+            mol.AddBond(int(b[0]), int(b[1]), bt[int(b[2])])
+        if protocol == "revisited":
+            rev = _revisited_stable_atoms(mol, symbols, bonds, formal_charges)
+        full, err = _sanitize_smiles(mol)
+        if full is None:
+            return False, None, None, 0, f"RDKit sanitization failed: {err}", rev
+        frags = Chem.GetMolFrags(mol, asMols=True)
+        nfrag = len(frags)
+        if protocol == "revisited":
+            if nfrag != 1:
+                return False, None, full, nfrag, f"{nfrag} fragments (revisited protocol needs one)", rev
+            return True, full, full, 1, None, rev
+        largest = max(frags, default=mol, key=lambda m: m.GetNumAtoms())
+        smiles, err = _sanitize_smiles(largest)
+        # EDM counts the molecule valid even if the fragment's SMILES fails.
+        return True, smiles, full, nfrag, (None if smiles is not None else f"largest fragment: {err}"), rev
+    except Exception as e:  # never let one molecule crash the batch
+        return False, None, None, 0, f"RDKit error: {type(e).__name__}: {e}", rev
+
+
+def score_range(lo, hi, data=None):
+    """Score molecules lo..hi-1 of the packed job arrays."""
+    d = data if data is not None else _SHARED
+    decoder, types, toff, bonds, boff, protocol, charges = d
+    out = []
+    for m in range(lo, hi):
+        t = types[toff[m]:toff[m + 1]]
+        syms = [decoder[x] for x in t]
+        b = bonds[boff[m]:boff[m + 1]]
+        fc = None if charges is None else charges[toff[m]:toff[m + 1]]
+        out.append(score_one(syms, b, protocol, fc))
+    return out
+
+
+def score_packed(data, n_jobs: int, min_parallel: int = 1500):
+    """Score all packed molecules, in parallel processes when worthwhile."""
+    global _SHARED
+    n = len(data[2]) - 1
+    if n == 0:
+        return []
+    if n_jobs <= 1 or n < min_parallel:
+        return score_range(0, n, data)
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    n_chunks = max(n_jobs * 4, 1)
+    edges = np.linspace(0, n, n_chunks + 1).astype(int)
+    ranges = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+    methods = mp.get_all_start_methods()
+    if "fork" in methods:
+        # Workers inherit the job arrays copy-on-write: only ranges travel.
+        _SHARED = data
+        try:
+            with ProcessPoolExecutor(max_workers=n_jobs, mp_context=mp.get_context("fork")) as ex:
+                futs = [ex.submit(score_range, a, b) for a, b in ranges]
+                results = [f.result() for f in futs]
+        finally:
+            _SHARED = None
+    else:  # pragma: no cover - spawn platforms
+        with ProcessPoolExecutor(max_workers=n_jobs) as ex:
+            futs = [ex.submit(score_range, 0, b - a, _slice(data, a, b)) for a, b in ranges]
+            results = [f.result() for f in futs]
+    return [r for part in results for r in part]
+
+
+def _slice(data, a, b):
+    decoder, types, toff, bonds, boff, protocol, charges = data
+    t = types[toff[a]:toff[b]]
+    bb = bonds[boff[a]:boff[b]]
+    c = None if charges is None else charges[toff[a]:toff[b]]
+    return decoder, t, toff[a:b + 1] - toff[a], bb, boff[a:b + 1] - boff[a], protocol, c

@@ -1,0 +1,92 @@
+"""Vectorised bond perception of the EDM protocol.
+
+Two distance computations are reproduced bit for bit, because EDM's own code
+uses two different ones:
+
+* stability (``check_stability``): float distance per pair computed as
+  ``sqrt(((dx*dx + dy*dy) + dz*dz))`` in the input precision, times 100;
+* the RDKit graph for validity (``build_xae_molecule``): ``torch.cdist`` on
+  the (n, 3) molecule, which switches to a matrix-product formula for more
+  than 25 atoms.  We call ``torch.cdist`` on batches of molecules of the same
+  size, which gives the same numbers as one call per molecule, and read the
+  lower triangle ``[i, j]`` with ``i > j`` as EDM does.
+
+A pair bonds with order ``k`` when ``100 * d < length_k + margin_k`` for all
+orders up to ``k`` (see :mod:`stomax.evaluate.tables`).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from . import tables
+
+PAIR_BUDGET = 1_500_000  # pairs per vectorised chunk (memory bound)
+
+
+class BondModel:
+    """Lookup tables for one atom decoder (index K = unknown element)."""
+
+    def __init__(self, decoder, dtype):
+        self.decoder = tuple(decoder)
+        self.K = len(decoder)
+        T = tables.threshold_tables(decoder)  # (3, K, K)
+        full = np.full((3, self.K + 1, self.K + 1), -np.inf)
+        full[:, : self.K, : self.K] = T
+        self.thr = full.astype(dtype)
+        self.allowed = tables.valence_table(decoder)  # (K+1, C+1)
+
+    def orders(self, d100: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Bond orders (int8) from distances in pm (B,n,n) and types (B,n)."""
+        ti, tj = t[:, :, None], t[:, None, :]
+        b1 = d100 < self.thr[0][ti, tj]
+        b2 = d100 < self.thr[1][ti, tj]
+        b3 = d100 < self.thr[2][ti, tj]
+        o = b1.astype(np.int8) * (1 + b2.astype(np.int8) * (1 + b3.astype(np.int8)))
+        n = o.shape[1]
+        idx = np.arange(n)
+        o[:, idx, idx] = 0
+        return o
+
+
+def stability_distances(P: np.ndarray) -> np.ndarray:
+    """(B,n,3) -> (B,n,n) distances in pm, EDM ``check_stability`` arithmetic."""
+    one_hundred = P.dtype.type(100)
+    with np.errstate(all="ignore"):
+        D = P[:, :, None, :] - P[:, None, :, :]
+        s = D[..., 0] * D[..., 0]
+        s = s + D[..., 1] * D[..., 1]
+        s = s + D[..., 2] * D[..., 2]
+        return np.sqrt(s) * one_hundred
+
+
+def graph_distances(P: np.ndarray) -> np.ndarray:
+    """(B,n,3) -> (B,n,n) distances in pm, EDM ``build_xae_molecule`` arithmetic."""
+    x = torch.from_numpy(np.ascontiguousarray(P))
+    with torch.no_grad():
+        d = torch.cdist(x, x, p=2)
+        d = 100 * d
+    return d.numpy()
+
+
+def perceive_group(P, T, model: BondModel, single_bonds_for_graph: bool, full_graph_orders: bool = False):
+    """Molecules of equal size n.
+
+    Returns (n_bonds_valence (B,n) int, graph_orders (B,n,n) int8 lower-triangle
+    used for the RDKit graph).
+    """
+    d_stab = stability_distances(P)
+    o_stab = model.orders(d_stab, T)
+    valence = o_stab.sum(axis=2, dtype=np.int64)
+    d_graph = graph_distances(P)
+    o_graph = model.orders(d_graph, T)
+    if single_bonds_for_graph and not full_graph_orders:
+        o_graph = np.minimum(o_graph, 1)
+    n = P.shape[1]
+    o_graph = o_graph * np.tril(np.ones((n, n), dtype=np.int8), -1)[None]
+    return valence, o_graph
+
+
+def atom_stable(valence: np.ndarray, T: np.ndarray, model: BondModel) -> np.ndarray:
+    cap = model.allowed.shape[1] - 1
+    return model.allowed[T, np.minimum(valence, cap)]

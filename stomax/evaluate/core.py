@@ -1,0 +1,405 @@
+"""The shared evaluator: EDM's metrics, vectorised, molecule by molecule."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from . import tables
+from . import _rdkit
+from .bonds import BondModel, perceive_group, atom_stable, PAIR_BUDGET
+
+PROTOCOLS = ("edm", "revisited")
+DATASETS = ("qm9", "geom")
+_DATASET_ALIASES = {"qm9": "qm9", "qm9_with_h": "qm9", "geom": "geom", "geom-drugs": "geom",
+                    "geom_drugs": "geom", "drugs": "geom"}
+
+# Aromatic bond lengths (pm) used by the opt-in "revisited" protocol: a ring
+# bond within +-AROMATIC_BAND pm of these counts as aromatic (typical values
+# for benzene, pyridine/pyrrole, pyrazole, furan, thiophene rings).
+AROMATIC_LENGTHS_PM = {("C", "C"): 139.5, ("C", "N"): 135.0, ("N", "N"): 134.0,
+                       ("C", "O"): 136.5, ("C", "S"): 171.5, ("N", "O"): 139.0,
+                       ("N", "S"): 165.0, ("B", "C"): 152.0, ("C", "P"): 175.0}
+AROMATIC_BAND_PM = 5.0
+
+
+def _version() -> str:
+    try:
+        import stomax
+
+        return getattr(stomax, "__version__", "unknown")
+    except Exception:  # pragma: no cover
+        return "unknown"
+
+
+@dataclasses.dataclass
+class MoleculeRecord:
+    """Per-molecule outcome.  ``smiles`` is the SMILES EDM's validity uses
+    (largest fragment under the EDM protocol, the whole molecule under
+    "revisited"); ``full_smiles`` is the whole sanitised molecule (the form of
+    EDM's training-set SMILES list)."""
+    stable: bool
+    n_stable_atoms: int
+    n_atoms: int
+    valid: bool
+    smiles: str | None
+    reason: str | None = None
+    full_smiles: str | None = None
+    n_fragments: int = 0
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass
+class Report:
+    metrics: dict
+    molecules: list
+    dataset: str = "qm9"
+    protocol: str = "edm"
+
+    def to_dict(self, molecules: bool = False) -> dict:
+        d = dict(self.metrics)
+        if molecules:
+            d["molecules"] = [m.to_dict() for m in self.molecules]
+        return d
+
+    def to_json(self, molecules: bool = False, **kw) -> str:
+        return json.dumps(self.to_dict(molecules), **kw)
+
+    def table(self) -> str:
+        m = self.metrics
+        rows = [("atom stability", "atom_stability"), ("molecule stability", "mol_stability"),
+                ("validity", "validity"), ("uniqueness", "uniqueness"),
+                ("valid x unique", "valid_and_unique"), ("novelty", "novelty")]
+        lines = [f"stomax eval  dataset={m['dataset']}  protocol={m['protocol']}  "
+                 f"molecules={m['n_molecules']}  atoms={m['n_atoms']}"]
+        for label, key in rows:
+            if key in m and m[key] is not None:
+                lines.append(f"  {label:<20s} {100 * m[key]:7.2f} %")
+        reasons = {}
+        for r in self.molecules:
+            if not r.valid and r.reason:
+                k = r.reason.split(":")[0]
+                reasons[k] = reasons.get(k, 0) + 1
+        if reasons:
+            lines.append("  invalid molecules by reason:")
+            for k, v in sorted(reasons.items(), key=lambda kv: -kv[1])[:8]:
+                lines.append(f"    {v:6d}  {k}")
+        return "\n".join(lines)
+
+    def __repr__(self) -> str:  # keep it short: molecules can be 100k
+        return f"Report({self.metrics!r}, molecules=<{len(self.molecules)}>)"
+
+
+# --------------------------------------------------------------------------
+# input handling
+
+def _to_numpy(a):
+    if a is None:
+        return None
+    try:
+        import torch
+
+        if isinstance(a, torch.Tensor):
+            return a.detach().cpu().numpy()
+    except ImportError:  # pragma: no cover
+        pass
+    return np.asarray(a)
+
+
+def _norm_dataset(dataset: str) -> str:
+    key = str(dataset).lower()
+    if key not in _DATASET_ALIASES:
+        raise ValueError(f"unknown dataset {dataset!r}; choose one of {DATASETS}")
+    return _DATASET_ALIASES[key]
+
+
+def _norm_protocol(protocol: str) -> str:
+    p = str(protocol).lower()
+    if p not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r}; choose one of {PROTOCOLS}")
+    return p
+
+
+def coerce_inputs(positions, atom_types, node_mask, decoder):
+    """-> positions (M,N,3) float32/64, types (M,N) int64, mask (M,N) bool."""
+    P = _to_numpy(positions)
+    T = _to_numpy(atom_types)
+    if P is None or T is None:
+        raise ValueError("positions and atom_types are required")
+    P = np.asarray(P)
+    if P.dtype == object:
+        raise ValueError("positions must be a numeric array (pad variable-size molecules and pass node_mask)")
+    if P.ndim == 2:  # one molecule
+        P = P[None]
+        T = np.asarray(T)[None]
+        if node_mask is not None:
+            node_mask = _to_numpy(node_mask)[None]
+    if P.ndim != 3 or P.shape[-1] != 3:
+        raise ValueError(f"positions must have shape (M, N, 3), got {P.shape}")
+    if P.dtype != np.float32 and P.dtype != np.float64:
+        P = P.astype(np.float32 if P.dtype == np.float16 else np.float64)
+    M, N = P.shape[:2]
+    T = np.asarray(T)
+    if T.ndim == 3:  # one-hot (M, N, K): EDM takes the argmax
+        if T.shape[:2] != (M, N):
+            raise ValueError(f"one_hot shape {T.shape} does not match positions {P.shape}")
+        if T.shape[2] != len(decoder):
+            raise ValueError(f"one_hot has {T.shape[2]} classes but the atom decoder has {len(decoder)} ({', '.join(decoder)})")
+        T = T.argmax(axis=2) if T.shape[2] else np.zeros((M, N), dtype=np.int64)
+    if T.shape != (M, N):
+        raise ValueError(f"atom_types shape {T.shape} does not match positions {P.shape}")
+    if not np.issubdtype(T.dtype, np.integer):
+        Tf = T.astype(np.float64)
+        if not np.all(np.isfinite(Tf) & (Tf == np.round(Tf))):
+            raise ValueError("atom_types must be integer indices into the atom decoder (or a one-hot array)")
+        T = Tf.astype(np.int64)
+    T = T.astype(np.int64)
+    if node_mask is None:
+        mask = np.ones((M, N), dtype=bool)
+    else:
+        mask = np.asarray(_to_numpy(node_mask))
+        if mask.ndim == 3 and mask.shape[2] == 1:  # EDM's (M, N, 1)
+            mask = mask[..., 0]
+        if mask.shape != (M, N):
+            raise ValueError(f"node_mask shape {mask.shape} does not match positions {P.shape}")
+        mask = mask.astype(bool)
+    return P, T, mask
+
+
+def _compact(P, T, mask, extra=None):
+    """Move masked atoms to the front of each row, keeping their order."""
+    order = np.argsort(~mask, axis=1, kind="stable")
+    Pc = np.take_along_axis(P, order[..., None], axis=1)
+    Tc = np.take_along_axis(T, order, axis=1)
+    Ec = None if extra is None else np.take_along_axis(extra, order, axis=1)
+    return Pc, Tc, Ec
+
+
+# --------------------------------------------------------------------------
+# reference SMILES for novelty
+
+def load_reference(reference) -> set | None:
+    if reference is None:
+        return None
+    if isinstance(reference, (set, frozenset)):
+        return set(reference)
+    if isinstance(reference, (str, os.PathLike)):
+        s = str(reference)
+        if s.lower() in ("qm9", "qm9-train", "qm9_train"):
+            from stomax.data.qm9 import train_smiles
+
+            return set(train_smiles())
+        p = pathlib.Path(s)
+        if not p.exists():
+            raise FileNotFoundError(f"reference SMILES file not found: {s}")
+        if p.suffix in (".pickle", ".pkl"):
+            import pickle
+
+            with open(p, "rb") as f:
+                return set(pickle.load(f))
+        if p.suffix == ".json":
+            return set(json.loads(p.read_text()))
+        return {ln.split()[0] for ln in p.read_text().splitlines() if ln.strip()}
+    return set(reference)
+
+
+# --------------------------------------------------------------------------
+# metrics
+
+def compute_metrics(records: Sequence[MoleculeRecord], *, dataset: str, protocol: str,
+                    reference: set | None = None) -> dict:
+    M = len(records)
+    n_atoms = int(sum(r.n_atoms for r in records))
+    n_stable_atoms = int(sum(r.n_stable_atoms for r in records))
+    n_stable = int(sum(bool(r.stable) for r in records))
+    valid = [r.smiles for r in records if r.valid]
+    n_valid = len(valid)
+    unique = set(valid)
+    m = {
+        "atom_stability": n_stable_atoms / n_atoms if n_atoms else 0.0,
+        "mol_stability": n_stable / M if M else 0.0,
+        "validity": n_valid / M if M else 0.0,
+        "uniqueness": len(unique) / n_valid if n_valid else 0.0,
+    }
+    m["valid_and_unique"] = m["validity"] * m["uniqueness"]
+    if reference is not None:
+        m["novelty"] = (sum(1 for s in unique if s not in reference) / len(unique)) if unique else 0.0
+    m.update({
+        "n_molecules": M, "n_atoms": n_atoms, "n_stable_molecules": n_stable,
+        "n_stable_atoms": n_stable_atoms, "n_valid": n_valid, "n_unique": len(unique),
+        "dataset": dataset, "protocol": protocol, "stomax_version": _version(),
+    })
+    return m
+
+
+def merge_reports(reports: Iterable[Report], reference_smiles=None) -> Report:
+    """Merge shards: metrics are recomputed on the union of molecules, so
+    uniqueness (and novelty) are over the merged set, never per shard."""
+    reports = list(reports)
+    if not reports:
+        raise ValueError("merge_reports needs at least one report")
+    ds = {r.dataset for r in reports}
+    pr = {r.protocol for r in reports}
+    if len(ds) != 1 or len(pr) != 1:
+        raise ValueError(f"cannot merge reports of different datasets/protocols: {ds} {pr}")
+    mols = [m for r in reports for m in r.molecules]
+    ref = load_reference(reference_smiles)
+    rep = Report({}, mols, ds.pop(), pr.pop())
+    rep.metrics = compute_metrics(mols, dataset=rep.dataset, protocol=rep.protocol, reference=ref)
+    return rep
+
+
+# --------------------------------------------------------------------------
+# the evaluator
+
+def _default_jobs() -> int:
+    try:
+        n = len(os.sched_getaffinity(0))
+    except Exception:  # pragma: no cover
+        n = os.cpu_count() or 1
+    return max(1, min(n, 8))
+
+
+def _aromatic_band(decoder, dtype):
+    K = len(decoder)
+    lo = np.full((K + 1, K + 1), np.inf)
+    hi = np.full((K + 1, K + 1), -np.inf)
+    for (a, b), v in AROMATIC_LENGTHS_PM.items():
+        if a in decoder and b in decoder:
+            i, j = decoder.index(a), decoder.index(b)
+            for x, y in ((i, j), (j, i)):
+                lo[x, y], hi[x, y] = v - AROMATIC_BAND_PM, v + AROMATIC_BAND_PM
+    return lo.astype(dtype), hi.astype(dtype)
+
+
+def evaluate(positions, atom_types, node_mask=None, *, dataset: str = "qm9", protocol: str = "edm",
+             reference_smiles=None, n_jobs: int | None = None, formal_charges=None) -> Report:
+    """Score molecules with EDM's definitions (or the opt-in "revisited" protocol).
+
+    positions: (M, N, 3) Angstrom; atom_types: (M, N) indices into the
+    dataset's atom decoder (QM9: H,C,N,O,F; GEOM: EDM's 16 elements) or a
+    one-hot (M, N, K); node_mask: (M, N) or (M, N, 1) bool (None = all atoms).
+    numpy arrays or torch tensors.  formal_charges (M, N) int is used by the
+    "revisited" protocol only.
+    """
+    dataset = _norm_dataset(dataset)
+    protocol = _norm_protocol(protocol)
+    decoder = tables.DECODERS[dataset]
+    K = len(decoder)
+    P, T, mask = coerce_inputs(positions, atom_types, node_mask, decoder)
+    FC = None
+    if formal_charges is not None:
+        FC = np.asarray(_to_numpy(formal_charges))
+        if FC.ndim == 2 and P.shape[0] == 1 and FC.shape[0] != 1 and FC.shape[0] == P.shape[1]:
+            FC = FC.reshape(1, -1)
+        if FC.shape != T.shape:
+            raise ValueError(f"formal_charges shape {FC.shape} does not match atom_types {T.shape}")
+        FC = FC.astype(np.int64)
+    ref = load_reference(reference_smiles)
+    n_jobs = _default_jobs() if n_jobs is None else max(1, int(n_jobs))
+
+    M, N = T.shape
+    Pc, Tc, FCc = _compact(P, T, mask, FC)
+    nat = mask.sum(axis=1).astype(np.int64)
+    slot = np.arange(N)[None, :] < nat[:, None]
+    known = (Tc >= 0) & (Tc < K)
+    Tk = np.where(known, Tc, K)
+    with np.errstate(all="ignore"):
+        finite_atom = np.isfinite(Pc).all(axis=2)
+    nonfinite = (~finite_atom & slot).any(axis=1)
+    unknown = (~known & slot).any(axis=1)
+
+    model = BondModel(decoder, Pc.dtype)
+    single_graph = dataset == "geom" and protocol == "edm"
+    if protocol == "revisited":
+        arom_lo, arom_hi = _aromatic_band(decoder, Pc.dtype)
+
+    n_stable = np.zeros(M, dtype=np.int64)
+    bond_parts = []  # (mol, i, j, order, aromatic)
+    for n in np.unique(nat):
+        n = int(n)
+        if n == 0:
+            continue
+        rows = np.nonzero(nat == n)[0]
+        step = max(1, PAIR_BUDGET // (n * n))
+        for s in range(0, len(rows), step):
+            r = rows[s:s + step]
+            Pg = np.ascontiguousarray(Pc[r, :n])
+            Tg = Tk[r, :n]
+            valence, og = perceive_group(Pg, Tg, model, single_graph)
+            n_stable[r] = atom_stable(valence, Tg, model).sum(axis=1)
+            b, i, j = np.nonzero(og)
+            o = og[b, i, j]
+            if protocol == "revisited":
+                from .bonds import graph_distances
+                d = graph_distances(Pg)[b, i, j]
+                ti, tj = Tg[b, i], Tg[b, j]
+                ar = (d >= arom_lo[ti, tj]) & (d <= arom_hi[ti, tj])
+            else:
+                ar = np.zeros(len(b), dtype=bool)
+            bond_parts.append(np.stack([r[b], i, j, o, ar], axis=1).astype(np.int64))
+
+    # RDKit jobs: every molecule with atoms, finite coordinates, known elements.
+    todo = np.nonzero((nat > 0) & ~nonfinite & ~unknown)[0]
+    if bond_parts:
+        allb = np.concatenate(bond_parts)
+        allb = allb[np.argsort(allb[:, 0], kind="stable")]
+    else:
+        allb = np.zeros((0, 5), dtype=np.int64)
+    is_todo = np.zeros(M, dtype=bool)
+    is_todo[todo] = True
+    allb = allb[is_todo[allb[:, 0]]]
+    counts = np.bincount(allb[:, 0], minlength=M)[todo]
+    boff = np.concatenate([[0], np.cumsum(counts)])
+    toff = np.concatenate([[0], np.cumsum(nat[todo])])
+    types_flat = Tk[todo][slot[todo]]
+    fc_flat = None if FCc is None else FCc[todo][slot[todo]]
+    packed = (decoder, types_flat, toff, allb[:, 1:], boff, protocol, fc_flat)
+    results = _rdkit.score_packed(packed, n_jobs)
+
+    records = []
+    res_iter = iter(results)
+    todo_set = is_todo
+    for m in range(M):
+        n = int(nat[m])
+        if todo_set[m]:
+            valid, smi, full, nfrag, reason, rev_stable = next(res_iter)
+            ns = int(n_stable[m]) if rev_stable is None else int(rev_stable)
+            records.append(MoleculeRecord(ns == n, ns, n, bool(valid), smi, reason, full, nfrag))
+            continue
+        if n == 0:
+            reason = "no atoms"
+        elif nonfinite[m]:
+            bad = np.nonzero(~finite_atom[m, :n])[0]
+            reason = f"non-finite coordinates (atom {int(bad[0])}{' and others' if len(bad) > 1 else ''})"
+        else:
+            bad = np.nonzero(~known[m, :n])[0]
+            reason = (f"unknown element: type index {int(Tc[m, bad[0]])} at atom {int(bad[0])} "
+                      f"(decoder {'/'.join(decoder)})")
+        records.append(MoleculeRecord(False, int(n_stable[m]), n, False, None, reason, None, 0))
+
+    metrics = compute_metrics(records, dataset=dataset, protocol=protocol, reference=ref)
+    return Report(metrics, records, dataset, protocol)
+
+
+def evaluate_edm(molecules: dict | None = None, *, one_hot=None, x=None, node_mask=None, charges=None,
+                 dataset: str = "qm9", **kw) -> Report:
+    """Score an upstream sampler's output: EDM's ``one_hot`` (M,N,K), ``x``
+    (M,N,3), ``node_mask`` (M,N,1) (and ``charges``, which EDM's metrics do
+    not use), as tensors or as the dict EDM's ``analyze_stability_for_molecules``
+    takes."""
+    if molecules is not None:
+        one_hot = molecules.get("one_hot", one_hot)
+        x = molecules.get("x", x)
+        node_mask = molecules.get("node_mask", node_mask)
+    if isinstance(one_hot, (list, tuple)):  # EDM's eval loop collects lists of batches
+        import torch
+
+        one_hot, x, node_mask = (torch.cat(list(v), 0) for v in (one_hot, x, node_mask))
+    return evaluate(x, one_hot, node_mask, dataset=dataset, **kw)
