@@ -2,14 +2,15 @@
 
 The schedule is defined on the integer lattice t = 0..T (T = 1000 by default):
 
-    f(t)      = (1 - (t / (T+1))^2)^2            # squared signal, power 2, "steps = T+1" grid
+    f(t)      = (1 - (t / T)^2)^2                # squared signal, power 2
     clipped   : alpha^2_t / alpha^2_{t-1} clipped to >= 0.001, then re-accumulated
     precision : alpha^2_t <- (1 - 2 s) alpha^2_t + s,   s = 1e-5
 
 so alpha_t ~= (1 - 2s)(1 - (t/T)^2) + s  in the notation of the brief (alpha^2 as above),
 mu_t = alpha_t = sqrt(alpha^2_t), sigma_t = sqrt(1 - alpha^2_t), and EDM's
-``gamma_t = log(sigma_t^2 / alpha_t^2)``.  The lattice (``x = linspace(0, T+1, T+1) / (T+1)``)
-reproduces EDM's table entry by entry.
+``gamma_t = log(sigma_t^2 / alpha_t^2)``.  The lattice
+(EDM's ``linspace(0, T+1, T+1) / (T+1)``, which is exactly t/T) reproduces EDM's table
+entry by entry.
 """
 from __future__ import annotations
 

@@ -1,0 +1,115 @@
+"""The embedded model object and the loader for the packaged weights."""
+from __future__ import annotations
+
+import hashlib
+import json
+from importlib import resources
+
+import numpy as np
+import torch
+from torch import nn
+
+from .model import EGNNDynamics, count_parameters
+from .schedule import Schedule
+
+__all__ = ["EmbeddedModel", "load_embedded", "weights_path", "QM9_N_NODES", "ATOM_DECODER"]
+
+ATOM_DECODER = ("H", "C", "N", "O", "F")
+ATOM_CHARGES = (1, 6, 7, 8, 9)
+#: atoms-per-molecule histogram of EDM's QM9 train split (equals EDM's qm9_with_h n_nodes)
+QM9_N_NODES = {3: 1, 4: 4, 5: 5, 6: 9, 7: 16, 8: 49, 9: 124, 10: 362, 11: 807, 12: 1689,
+               13: 3060, 14: 5136, 15: 7796, 16: 10644, 17: 13025, 18: 13364, 19: 13832,
+               20: 9482, 21: 9970, 22: 3393, 23: 4848, 24: 539, 25: 1506, 26: 48, 27: 266,
+               29: 25}
+MAX_N_NODES = 29
+#: EDM's input normalisation: x / 1, one-hot / 4, charge / 10
+NORM_X, NORM_ONEHOT, NORM_CHARGE = 1.0, 4.0, 10.0
+WEIGHTS_NAME = "qm9_small"
+
+
+class EmbeddedModel(nn.Module):
+    """Network + schedule of the embedded default.  The diffused state is ``(B, N, 3 + 5 + 1)``:
+    positions (zero CoM), one-hot / 4, atomic number / 10 (EDM's QM9 layout, include_charges)."""
+
+    n_dims = 3
+    num_classes = 5
+    include_charges = True
+
+    def __init__(self, net: EGNNDynamics, schedule: Schedule | None = None, info: dict | None = None):
+        super().__init__()
+        self.net = net
+        self.schedule = schedule or Schedule(1000)
+        self.T = self.schedule.T
+        self.info = dict(info or {})
+
+    @property
+    def n_features(self) -> int:
+        return self.num_classes + int(self.include_charges)
+
+    @property
+    def state_dim(self) -> int:
+        return self.n_dims + self.n_features
+
+    def predict_eps(self, x_t: torch.Tensor, t, node_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """eps_hat for the state ``x_t`` (B, N, 9) at time ``t`` in [0, 1] (float or (B,))."""
+        B, N, _ = x_t.shape
+        if node_mask is None:
+            node_mask = torch.ones(B, N, dtype=torch.bool, device=x_t.device)
+        node_mask = node_mask.reshape(B, N).bool()
+        ex, eh = self.net(x_t[..., :3], x_t[..., 3:], t, node_mask)
+        return torch.cat([ex, eh], dim=-1)
+
+    def forward(self, x_t, t, node_mask=None):
+        return self.predict_eps(x_t, t, node_mask)
+
+    def sample(self, n_samples: int, sampler=None, **kwargs) -> dict:
+        """Sample molecules (see :func:`stomax.embedded.sample.sample`); ``sampler=None`` is the
+        native rule, or the one ``stomax.use(model, ...)`` put in force."""
+        from .sample import sample as _sample
+        return _sample(self, n_samples, "default" if sampler is None else sampler, **kwargs)
+
+
+def weights_path(name: str = WEIGHTS_NAME, suffix: str = ".pt"):
+    return resources.files("stomax.embedded").joinpath("weights", name + suffix)
+
+
+def load_embedded(device: str = "cpu", path=None) -> EmbeddedModel:
+    """The trained embedded default model from the packaged EMA weights (weights_only load)."""
+    if path is None:
+        wp = weights_path()
+        jp = weights_path(suffix=".json")
+    else:
+        import pathlib
+        wp = pathlib.Path(path)
+        jp = wp.with_suffix(".json")
+    with resources.as_file(wp) as p:
+        data = p.read_bytes()
+        sd = torch.load(p, map_location=device, weights_only=True)
+    info = {}
+    try:
+        info = json.loads(jp.read_text())
+    except (FileNotFoundError, OSError, ValueError):
+        pass
+    if not info and path is not None:  # a snapshot inside a training run directory
+        import pathlib
+        cfg = pathlib.Path(path).parent / "config.json"
+        if cfg.exists():
+            c = json.loads(cfg.read_text())
+            info = {"architecture": c["model"], "T": c["args"]["T"]}
+    arch = info.get("architecture", {})
+    net = EGNNDynamics(in_node_nf=arch.get("in_node_nf", 6), hidden=arch.get("hidden", 128),
+                       n_layers=arch.get("n_layers", 4), coords_range=arch.get("coords_range", 15.0))
+    net.load_state_dict(sd)
+    net.eval()
+    for p_ in net.parameters():
+        p_.requires_grad_(False)
+    info.setdefault("n_params", count_parameters(net))
+    info["checkpoint_sha256"] = hashlib.sha256(data).hexdigest()
+    model = EmbeddedModel(net, Schedule(info.get("T", 1000)), info)
+    return model.to(device)
+
+
+def n_nodes_distribution() -> tuple[np.ndarray, np.ndarray]:
+    sizes = np.array(sorted(QM9_N_NODES), dtype=np.int64)
+    counts = np.array([QM9_N_NODES[int(s)] for s in sizes], dtype=np.float64)
+    return sizes, counts / counts.sum()

@@ -1,0 +1,143 @@
+"""Sampling from the embedded model with any member of the sampler family.
+
+* Node counts are drawn from the QM9 train histogram, one draw per molecule from that molecule's
+  own seed; molecules are then grouped by atom count, so a batch has no padding at all.
+* Every molecule owns a generator seeded from ``(run seed, molecule index)``
+  (:class:`stomax.noise.PerMoleculeNoise`), used for its initial noise, every step's noise and the
+  t = 0 decode noise, in that order: its sample does not depend on batch size or order.
+* The grid lies on the 1/T lattice (``stomax.grid.lattice_grid``): the native 1000 steps, a step
+  count K, or an explicit descending list of integer timesteps (or of floats k/T).
+* The final t = 0 decode is EDM's ``sample_p_xh_given_z0``: one more network call at t = 0,
+  x ~ N(x0_hat, (sigma_0/alpha_0)^2), atom types = argmax of z_0's one-hot channels, charges =
+  round(10 z_0 charge channel).
+"""
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from .loader import (ATOM_CHARGES, MAX_N_NODES, NORM_CHARGE, NORM_ONEHOT, NORM_X, EmbeddedModel,
+                     n_nodes_distribution)
+
+__all__ = ["sample", "draw_num_atoms", "make_grid"]
+
+
+def draw_num_atoms(seed: int, indices: Sequence[int]) -> np.ndarray:
+    """Atom count of each molecule, from the QM9 histogram, seeded per molecule."""
+    from stomax.noise import molecule_seed
+    sizes, probs = n_nodes_distribution()
+    cdf = np.cumsum(probs)
+    out = np.empty(len(indices), dtype=np.int64)
+    for k, i in enumerate(indices):
+        u = np.random.default_rng([molecule_seed(seed, int(i)), 0x5A5E]).random()
+        out[k] = sizes[min(int(np.searchsorted(cdf, u, side="right")), len(sizes) - 1)]
+    return out
+
+
+def make_grid(T: int, n_steps: int | None = None, grid=None) -> list[int]:
+    """Descending integer timesteps from T to 0 on the 1/T lattice."""
+    from stomax.grid import check_grid, lattice_grid
+    if grid is None:
+        return lattice_grid(T, n_steps)
+    g = list(grid)
+    if g and all(isinstance(v, float) for v in g) and max(g) <= 1.0:
+        k = [round(v * T) for v in g]
+        if any(abs(v * T - kk) > 1e-6 for v, kk in zip(g, k)):
+            raise ValueError("grid times must lie on the 1/T lattice (t = k/T); the schedule is a "
+                             f"table on that lattice (T={T})")
+        g = k
+    g = [int(v) for v in g]
+    check_grid(g)
+    if g[0] != T or g[-1] != 0:
+        raise ValueError(f"the grid must run from T={T} (pure noise) to 0, got {g[0]}..{g[-1]}")
+    return g
+
+
+def _as_sampler(sampler):
+    import stomax
+    if sampler is None:
+        sampler = "default"
+    if isinstance(sampler, str):
+        return stomax.sampler(sampler)
+    return sampler
+
+
+@torch.no_grad()
+def _sample_batch(model: EmbeddedModel, n: int, indices, grid, sampler, seed, progress=None):
+    from stomax.core import StepState, reverse_step
+    from stomax.noise import PerMoleculeNoise, remove_mean
+    from stomax.samplers import Coefficients
+
+    B = len(indices)
+    D = model.state_dim
+    noise = PerMoleculeNoise(seed, indices)
+    mask = torch.ones(B, n, dtype=torch.bool)
+    like = torch.empty(B, n, D)
+    sched = model.schedule
+    T = sched.T
+    z = noise(like, mask, 3)
+    for t, s in zip(grid[:-1], grid[1:]):
+        eps = model.predict_eps(z, float(t) / T, mask)
+        mu_t, sigma_t = (float(v) for v in (sched.mu[t], sched.sigma[t]))
+        mu_s, sigma_s = (float(v) for v in (sched.mu[s], sched.sigma[s]))
+        zn = noise(like, mask, 3)
+        z = reverse_step(StepState(z, mask, 3, None, t / T, s / T), eps,
+                         Coefficients(mu_t, sigma_t, mu_s, sigma_s), zn, sampler)
+        if progress is not None:
+            progress(0)
+    # t = 0 decode (EDM sample_p_xh_given_z0)
+    mu0, sigma0 = float(sched.mu[0]), float(sched.sigma[0])
+    eps = model.predict_eps(z, 0.0, mask)
+    x0 = (z - sigma0 * eps) / mu0
+    zn = noise(like, mask, 3)
+    xh = x0 + (sigma0 / mu0) * zn
+    pos = remove_mean(xh[..., :3], mask) * NORM_X
+    onehot = z[..., 3:3 + model.num_classes] * NORM_ONEHOT
+    types = onehot.argmax(-1)
+    charges = torch.round(z[..., -1] * NORM_CHARGE).long()
+    return pos.numpy().astype(np.float32), types.numpy().astype(np.int64), charges.numpy()
+
+
+def sample(model: EmbeddedModel, n_samples: int, sampler="default", *, n_steps: int | None = None,
+           grid=None, seed: int = 0, first_index: int = 0, batch_size: int = 100,
+           num_atoms: Sequence[int] | None = None, max_n_nodes: int = MAX_N_NODES,
+           progress: Callable[[int], None] | None = None) -> dict:
+    """Sample ``n_samples`` molecules; molecule ``k`` is global molecule ``first_index + k``.
+
+    ``sampler``: a :class:`stomax.samplers.Sampler` or a name for ``stomax.sampler`` (``"default"``
+    = the native Markov + posterior rule).  The noise is always per-molecule, seeded from
+    ``seed`` (the sampler's ``rng`` setting is not used: this model has no upstream RNG order).
+    Returns numpy ``positions`` (M, max_n_nodes, 3) float32 Angstrom, ``atom_types`` (M, N) int64
+    (H, C, N, O, F = 0..4), ``node_mask`` (M, N) bool, ``charges`` (M, N) int64 (decoded charge
+    channel), ``num_atoms`` (M,).  ``progress(k)`` is called with the number of molecules done.
+    """
+    sampler = _as_sampler(sampler)
+    grid = make_grid(model.T, n_steps, grid)
+    indices = np.arange(first_index, first_index + n_samples, dtype=np.int64)
+    if num_atoms is None:
+        num_atoms = draw_num_atoms(seed, indices)
+    num_atoms = np.asarray(num_atoms, dtype=np.int64)
+    if len(num_atoms) != n_samples:
+        raise ValueError("num_atoms must have one entry per molecule")
+    N = max(int(max_n_nodes), int(num_atoms.max()) if n_samples else 0)
+    positions = np.zeros((n_samples, N, 3), dtype=np.float32)
+    atom_types = np.zeros((n_samples, N), dtype=np.int64)
+    charges = np.zeros((n_samples, N), dtype=np.int64)
+    node_mask = np.zeros((n_samples, N), dtype=bool)
+    done = 0
+    for n in np.unique(num_atoms):
+        rows = np.nonzero(num_atoms == n)[0]
+        for b in range(0, len(rows), batch_size):
+            r = rows[b:b + batch_size]
+            p, ty, ch = _sample_batch(model, int(n), indices[r].tolist(), grid, sampler, seed)
+            positions[r, :n] = p
+            atom_types[r, :n] = ty
+            charges[r, :n] = ch
+            node_mask[r, :n] = True
+            done += len(r)
+            if progress is not None:
+                progress(done)
+    return dict(positions=positions, atom_types=atom_types, node_mask=node_mask,
+                charges=charges, num_atoms=num_atoms)

@@ -1,0 +1,168 @@
+"""The embedded default model: weights, equivariance, sampling, seeding (fast, offline)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from stomax.embedded.loader import EmbeddedModel, load_embedded, weights_path
+from stomax.embedded.model import EGNNDynamics
+from stomax.embedded.sample import draw_num_atoms, make_grid, sample
+from stomax.embedded.schedule import Schedule, polynomial_alphas2
+
+
+def _small_model(seed=0):
+    torch.manual_seed(seed)
+    return EmbeddedModel(EGNNDynamics(in_node_nf=6, hidden=32, n_layers=2)).eval()
+
+
+def _random_rotation(gen):
+    q, r = torch.linalg.qr(torch.randn(3, 3, generator=gen, dtype=torch.float64))
+    q = q * torch.sign(torch.diagonal(r))
+    if torch.det(q) < 0:
+        q[:, 0] = -q[:, 0]
+    return q
+
+
+# ------------------------------------------------------------------------------ schedule
+
+def test_polynomial_2_schedule_matches_paper_formula():
+    s = Schedule(1000)
+    a2 = polynomial_alphas2(1000)
+    assert a2.shape == (1001,)
+    assert np.all(np.diff(a2) < 0)  # signal decreases monotonically
+    assert abs(a2[0] - (1 - 1e-5)) < 1e-12 and abs(a2[-1] - 1e-5) < 1e-8
+    # alpha^2 = (1-2s) f(t) + s with f = (1-(t/T)^2)^2 away from the clipped end
+    x = np.arange(1001) / 1000
+    f = (1 - x ** 2) ** 2
+    assert np.allclose(a2[:900], (1 - 2e-5) * f[:900] + 1e-5, rtol=0, atol=1e-12)
+    ratio = a2[1:] / a2[:-1]
+    assert ratio.min() >= 1e-3 * (1 - 1e-9)  # per-step ratio clipped
+    assert np.allclose(s.mu ** 2 + s.sigma ** 2, 1.0)
+    mu, sigma = s(0.5)
+    assert math.isclose(float(mu), s.mu[500], rel_tol=1e-6)
+    with pytest.raises(ValueError):
+        s(0.5004)  # off the 1/T lattice: refused, never silently rounded
+
+
+# -------------------------------------------------------------------------- checkpoint
+
+def test_packaged_checkpoint_loads_weights_only():
+    with weights_path().open("rb") as f:
+        sd = torch.load(f, map_location="cpu", weights_only=True)
+    assert all(isinstance(v, torch.Tensor) for v in sd.values())
+    model = load_embedded()
+    assert isinstance(model, EmbeddedModel)
+    n = sum(p.numel() for p in model.parameters())
+    assert 100_000 < n < 1_600_000
+    assert model.info.get("n_params") == n
+    assert len(model.info["checkpoint_sha256"]) == 64
+
+
+# ------------------------------------------------------------------------- equivariance
+
+def test_predict_eps_shape_and_e3_equivariance():
+    model = _small_model()
+    gen = torch.Generator().manual_seed(1)
+    B, N = 3, 11
+    mask = torch.ones(B, N, dtype=torch.bool)
+    mask[1, 8:] = False
+    x = torch.randn(B, N, 3, generator=gen, dtype=torch.float64) * mask[..., None]
+    x = x - x.sum(1, keepdim=True) / mask.sum(1)[:, None, None]
+    x = x * mask[..., None]
+    h = torch.randn(B, N, 6, generator=gen, dtype=torch.float64) * mask[..., None]
+    z = torch.cat([x, h], -1)
+    model = model.double()
+    t = torch.tensor([0.3, 0.7, 0.01], dtype=torch.float64)
+    eps = model.predict_eps(z, t, mask)
+    assert eps.shape == (B, N, 9)
+    assert torch.all(eps[~mask] == 0)
+    # coordinate output is zero centre of mass
+    assert torch.allclose(eps[..., :3].sum(1), torch.zeros(B, 3, dtype=torch.float64), atol=1e-10)
+    R = _random_rotation(gen)
+    shift = torch.randn(1, 1, 3, generator=gen, dtype=torch.float64)
+    z2 = torch.cat([(x @ R.T + shift) * mask[..., None], h], -1)
+    eps2 = model.predict_eps(z2, t, mask)
+    assert torch.allclose(eps2[..., :3], (eps[..., :3] @ R.T) * mask[..., None], atol=1e-9)
+    assert torch.allclose(eps2[..., 3:], eps[..., 3:], atol=1e-9)
+    # reflections too (E(3))
+    P = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64))
+    eps3 = model.predict_eps(torch.cat([x @ P, h], -1), t, mask)
+    assert torch.allclose(eps3[..., :3], eps[..., :3] @ P, atol=1e-9)
+    # padding atoms do not influence real ones
+    z4 = z.clone()
+    z4[1, 8:] = 123.0
+    eps4 = model.predict_eps(z4, t, mask)
+    assert torch.allclose(eps4[1, :8], eps[1, :8], atol=1e-9)
+
+
+def test_hooks_answer_for_embedded_model_only():
+    from stomax_adapters import embedded as plugin
+    model = _small_model()
+    z = torch.randn(2, 5, 9)
+    eps = plugin.predict_eps(model=model, x_t=z, t=0.5, context={"node_mask": None})
+    assert eps.shape == z.shape
+    mu, sigma = plugin.schedule(model=model, t=0.25)
+    assert math.isclose(float(mu) ** 2 + float(sigma) ** 2, 1.0, rel_tol=1e-6)
+    assert plugin.predict_eps(model=object(), x_t=z, t=0.5, context={}) is None
+    assert plugin.schedule(model=object(), t=0.5) is None
+    assert plugin.ADAPTER.claims(model) and not plugin.ADAPTER.claims(object())
+
+
+# ----------------------------------------------------------------------------- sampling
+
+def test_ten_molecules_end_to_end_and_batch_size_independence():
+    model = _small_model()
+    a = sample(model, 10, "default", n_steps=8, seed=3, batch_size=100)
+    b = sample(model, 10, "default", n_steps=8, seed=3, batch_size=3)
+    assert a["positions"].shape == (10, 29, 3) and a["positions"].dtype == np.float32
+    assert a["atom_types"].shape == (10, 29) and a["node_mask"].dtype == bool
+    assert np.array_equal(a["node_mask"].sum(1), a["num_atoms"])
+    assert np.isfinite(a["positions"]).all()
+    np.testing.assert_array_equal(a["positions"], b["positions"])
+    np.testing.assert_array_equal(a["atom_types"], b["atom_types"])
+    # molecule 5 of a run equals molecule 0 of a run starting at index 5
+    c = sample(model, 2, "default", n_steps=8, seed=3, first_index=5)
+    np.testing.assert_array_equal(c["positions"][0], a["positions"][5])
+    # positions are zero-CoM, padding zero
+    m = a["node_mask"]
+    com = (a["positions"] * m[..., None]).sum(1) / m.sum(1)[:, None]
+    assert np.abs(com).max() < 1e-4
+    assert np.all(a["positions"][~m] == 0)
+    # another seed or sampler gives other samples
+    d = sample(model, 10, "stomax", n_steps=8, seed=3)
+    assert not np.allclose(d["positions"], a["positions"])
+
+
+def test_num_atoms_follow_qm9_histogram():
+    n = draw_num_atoms(0, range(4000))
+    assert n.min() >= 3 and n.max() <= 29
+    assert 17.0 < n.mean() < 19.0  # QM9 mean 18.0
+    assert np.array_equal(draw_num_atoms(0, [7, 8]), n[7:9])
+
+
+def test_grids_stay_on_lattice():
+    assert make_grid(1000) == list(range(1000, -1, -1))
+    assert make_grid(1000, 10) == list(range(1000, -1, -100))
+    g = make_grid(1000, 7)
+    assert g[0] == 1000 and g[-1] == 0 and len(g) == 8
+    assert make_grid(1000, grid=[1.0, 0.5, 0.0]) == [1000, 500, 0]
+    with pytest.raises(Exception):
+        make_grid(1000, grid=[1.0, 0.5004, 0.0])
+    with pytest.raises(Exception):
+        make_grid(1000, grid=[1000, 600, 700, 0])
+
+
+def test_use_patches_model_sample_and_restores():
+    import stomax
+    model = _small_model()
+    base = model.sample(3, n_steps=5, seed=0)
+    ref = sample(model, 3, stomax.sampler("stomax"), n_steps=5, seed=0)
+    with stomax.use(model, "stomax"):
+        patched = model.sample(3, n_steps=5, seed=0)
+    np.testing.assert_array_equal(patched["positions"], ref["positions"])
+    after = model.sample(3, n_steps=5, seed=0)
+    np.testing.assert_array_equal(after["positions"], base["positions"])
+    assert "sample" not in model.__dict__
