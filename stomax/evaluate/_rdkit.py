@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 _BT = None
+_ATOMS: dict = {}
 _SHARED = None  # set by the parent before forking workers
 
 
@@ -57,7 +58,7 @@ def _revisited_stable_atoms(mol, symbols, bonds, formal_charges):
         in_ring = [False] * len(bonds)
     v = [0] * n
     a = [0] * n
-    for k, (i, j, o, ar) in enumerate(bonds):
+    for k, (i, j, o, ar) in enumerate(bonds.tolist() if hasattr(bonds, "tolist") else bonds):
         i, j = int(i), int(j)
         if ar and in_ring[k]:
             a[i] += 1
@@ -83,23 +84,33 @@ def score_one(symbols, bonds, protocol="edm", formal_charges=None):
     try:
         mol = Chem.RWMol()
         for k, s in enumerate(symbols):
-            a = Chem.Atom(s)
             if formal_charges is not None and formal_charges[k]:
+                a = Chem.Atom(s)
                 a.SetFormalCharge(int(formal_charges[k]))
-            mol.AddAtom(a)
-        for b in bonds:
-            mol.AddBond(int(b[0]), int(b[1]), bt[int(b[2])])
+            else:
+                a = _ATOMS.get(s)
+                if a is None:
+                    a = _ATOMS[s] = Chem.Atom(s)
+            mol.AddAtom(a)  # RDKit copies the atom
+        blist = bonds.tolist() if hasattr(bonds, "tolist") else list(bonds)
+        add = mol.AddBond
+        for b in blist:
+            add(b[0], b[1], bt[b[2]])
         if protocol == "revisited":
             rev = _revisited_stable_atoms(mol, symbols, bonds, formal_charges)
         full, err = _sanitize_smiles(mol)
         if full is None:
             return False, None, None, 0, f"RDKit sanitization failed: {err}", rev
-        frags = Chem.GetMolFrags(mol, asMols=True)
-        nfrag = len(frags)
+        nfrag = len(Chem.GetMolFrags(mol))
         if protocol == "revisited":
             if nfrag != 1:
                 return False, None, full, nfrag, f"{nfrag} fragments (revisited protocol needs one)", rev
             return True, full, full, 1, None, rev
+        if nfrag <= 1:
+            # The largest fragment is the molecule itself; re-sanitising the
+            # copy gives the same SMILES (checked against EDM's code).
+            return True, full, full, nfrag, None, rev
+        frags = Chem.GetMolFrags(mol, asMols=True)
         largest = max(frags, default=mol, key=lambda m: m.GetNumAtoms())
         smiles, err = _sanitize_smiles(largest)
         # EDM counts the molecule valid even if the fragment's SMILES fails.

@@ -36,13 +36,17 @@ class BondModel:
         self.thr = full.astype(dtype)
         self.allowed = tables.valence_table(decoder)  # (K+1, C+1)
 
-    def orders(self, d100: np.ndarray, t: np.ndarray) -> np.ndarray:
+    def pair_index(self, t: np.ndarray) -> np.ndarray:
+        return t[:, :, None] * (self.K + 1) + t[:, None, :]
+
+    def orders(self, d100: np.ndarray, t: np.ndarray, pt: np.ndarray | None = None) -> np.ndarray:
         """Bond orders (int8) from distances in pm (B,n,n) and types (B,n)."""
-        ti, tj = t[:, :, None], t[:, None, :]
-        b1 = d100 < self.thr[0][ti, tj]
-        b2 = d100 < self.thr[1][ti, tj]
-        b3 = d100 < self.thr[2][ti, tj]
-        o = b1.astype(np.int8) * (1 + b2.astype(np.int8) * (1 + b3.astype(np.int8)))
+        if pt is None:
+            pt = self.pair_index(t)
+        o = (d100 < self.thr[0].ravel().take(pt)).view(np.int8)
+        o2 = (d100 < self.thr[1].ravel().take(pt)).view(np.int8)
+        o3 = (d100 < self.thr[2].ravel().take(pt)).view(np.int8)
+        o = o * (1 + o2 * (1 + o3))
         n = o.shape[1]
         idx = np.arange(n)
         o[:, idx, idx] = 0
@@ -75,11 +79,12 @@ def perceive_group(P, T, model: BondModel, single_bonds_for_graph: bool, full_gr
     Returns (n_bonds_valence (B,n) int, graph_orders (B,n,n) int8 lower-triangle
     used for the RDKit graph).
     """
+    pt = model.pair_index(T)
     d_stab = stability_distances(P)
-    o_stab = model.orders(d_stab, T)
+    o_stab = model.orders(d_stab, T, pt)
     valence = o_stab.sum(axis=2, dtype=np.int64)
     d_graph = graph_distances(P)
-    o_graph = model.orders(d_graph, T)
+    o_graph = model.orders(d_graph, T, pt)
     if single_bonds_for_graph and not full_graph_orders:
         o_graph = np.minimum(o_graph, 1)
     n = P.shape[1]
