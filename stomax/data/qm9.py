@@ -225,9 +225,13 @@ def load_split(split: str, *, properties: bool = False) -> dict[str, np.ndarray]
 
 
 def train_smiles(refresh: bool = False, n_jobs: int | None = None) -> list[str]:
-    """Canonical SMILES (our evaluator's pipeline: EDM bonds -> RDKit ->
-    largest fragment) of every valid training molecule, in split order.
-    Cached."""
+    """Canonical SMILES of every training molecule that RDKit sanitises, in
+    split order, computed by our evaluator's pipeline (EDM's bonds -> RDKit).
+
+    As in EDM's ``qm9_smiles.pickle`` (the novelty reference of EDM's
+    ``BasicMolecularMetrics``), these are SMILES of the whole molecule, not of
+    its largest fragment, so novelty computed against this list equals EDM's.
+    Cached under :func:`cache_dir`."""
     path = cache_dir() / f"qm9_train_smiles_{_source_key()}_{_smiles_pipeline_key()}.json"
     if path.exists() and not refresh:
         try:
@@ -238,7 +242,7 @@ def train_smiles(refresh: bool = False, n_jobs: int | None = None) -> list[str]:
 
     d = load_split("train")
     rep = evaluate(d["positions"], d["atom_types"], d["node_mask"], dataset="qm9", n_jobs=n_jobs)
-    smiles = [m.smiles for m in rep.molecules if m.smiles is not None]
+    smiles = [m.full_smiles for m in rep.molecules if m.full_smiles is not None]
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     with os.fdopen(fd, "w") as f:
         json.dump(smiles, f)
@@ -252,3 +256,111 @@ def _smiles_pipeline_key() -> str:
         return "rdkit" + rdBase.rdkitVersion.replace(".", "")
     except Exception:  # pragma: no cover
         return "nordkit"
+
+
+# --------------------------------------------------------------------------
+# Files in the layout EDM / UniGEM / GeoBFN load
+
+# Per-element reference energies (Hartree; Cv in cal/mol/K) of QM9's
+# ``atomref.txt`` (Ramakrishnan et al. 2014), used by EDM/Cormorant to build
+# the ``*_thermo`` keys.  Order: ZPVE, U0, U, H, G, Cv.
+_ATOMREF = {
+    1: (0.0, -0.500273, -0.498857, -0.497912, -0.510927, 2.981),
+    6: (0.0, -37.846772, -37.845355, -37.844411, -37.861317, 2.981),
+    7: (0.0, -54.583861, -54.582445, -54.581501, -54.598897, 2.981),
+    8: (0.0, -75.064579, -75.063162, -75.062219, -75.079532, 2.981),
+    9: (0.0, -99.718730, -99.717314, -99.716370, -99.733544, 2.981),
+}
+_THERMO_KEYS = ("zpve", "U0", "U", "H", "G", "Cv")
+EDM_SPLIT_FILES = {"train": "train.npz", "valid": "valid.npz", "test": "test.npz"}
+
+
+def edm_arrays(split: str) -> dict[str, np.ndarray]:
+    """One split as EDM's ``qm9/temp/qm9/<split>.npz`` holds it: keys
+    ``num_atoms, charges, positions, index`` + the QM9 properties + ``*_thermo``,
+    dtypes as EDM writes them (int64 / float32 / float64 thermo), padded to the
+    split's largest molecule, rows in ascending GDB order."""
+    d = load_split(split, properties=True)
+    nmax = int(d["num_atoms"].max())
+    out = {
+        "num_atoms": d["num_atoms"].astype(np.int64),
+        "charges": d["charges"][:, :nmax].astype(np.int64),
+        "positions": d["positions"][:, :nmax].astype(np.float32),
+        "index": d["index"].astype(np.int64),
+    }
+    for k in EDM_PROPERTY_KEYS:
+        out[k] = d[k].astype(np.float32)
+    counts = {z: (d["charges"] == z).sum(axis=1) for z in _ATOMREF}
+    for t, key in enumerate(_THERMO_KEYS):
+        out[key + "_thermo"] = sum(_ATOMREF[z][t] * counts[z] for z in _ATOMREF).astype(np.float64)
+    return out
+
+
+def write_edm_layout(out_dir, splits=SPLITS, smiles: bool = True, force: bool = False) -> dict:
+    """Write ``OUT/qm9/{train,valid,test}.npz`` and ``OUT/qm9_smiles.pickle``.
+
+    EDM and UniGEM read ``qm9/temp/qm9/<split>.npz`` and
+    ``qm9/temp/qm9_smiles.pickle`` relative to the checkout, so use
+    ``out_dir = CHECKOUT/qm9/temp``.  GeoBFN reads ``<datadir>/<split>.npz``:
+    point its ``dataset.datadir`` at ``OUT/qm9``.  Files already written from
+    the same source are kept unless ``force``.
+    """
+    import pickle
+
+    out = pathlib.Path(out_dir)
+    (out / "qm9").mkdir(parents=True, exist_ok=True)
+    stamp_path = out / "qm9" / ".stomax-source.json"
+    stamp = {"source": _source_key(), "smiles": _smiles_pipeline_key()}
+    old = {}
+    if stamp_path.exists():
+        try:
+            old = json.loads(stamp_path.read_text())
+        except Exception:
+            old = {}
+    written = {}
+    for split in splits:
+        split = _check_split(split)
+        path = out / "qm9" / EDM_SPLIT_FILES[split]
+        if path.exists() and not force and old.get("source") == stamp["source"]:
+            written[split] = (path, "kept")
+            continue
+        arrays = edm_arrays(split)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+        written[split] = (path, "written")
+    if smiles:
+        path = out / "qm9_smiles.pickle"
+        if path.exists() and not force and old.get("smiles") == stamp["smiles"] and old.get("source") == stamp["source"]:
+            written["smiles"] = (path, "kept")
+        else:
+            tmp = path.with_suffix(".tmp")
+            with open(tmp, "wb") as f:
+                pickle.dump(train_smiles(), f)
+            os.replace(tmp, path)
+            written["smiles"] = (path, "written")
+    stamp_path.write_text(json.dumps(stamp))
+    return written
+
+
+def write_arrays(out_dir, splits=SPLITS, force: bool = False) -> dict:
+    """Write ``OUT/qm9_<split>.npz`` molecule arrays files (SPEC 3 format,
+    readable by ``stomax eval``) with ``positions, atom_types, node_mask,
+    charges, num_atoms, index``."""
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = {}
+    for split in splits:
+        split = _check_split(split)
+        path = out / f"qm9_{split}.npz"
+        stamp = out / f".qm9_{split}.source"
+        if path.exists() and not force and stamp.exists() and stamp.read_text() == _source_key():
+            written[split] = (path, "kept")
+            continue
+        d = load_split(split)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, **d)
+        os.replace(tmp, path)
+        stamp.write_text(_source_key())
+        written[split] = (path, "written")
+    return written

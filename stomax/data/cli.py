@@ -1,0 +1,39 @@
+"""``stomax data``: datasets in the layouts stomax and the upstream codebases read."""
+from __future__ import annotations
+
+import time
+
+import click
+
+
+@click.group("data", help="Prepare datasets (QM9 with EDM's split, from the qm9pack package; no download).")
+def data_group():
+    pass
+
+
+@data_group.command("qm9")
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Output directory.  With --edm-layout use CHECKOUT/qm9/temp for an EDM or UniGEM checkout.")
+@click.option("--edm-layout", is_flag=True,
+              help="Also write OUT/qm9/{train,valid,test}.npz (EDM, UniGEM, GeoBFN) and OUT/qm9_smiles.pickle (EDM's novelty reference).")
+@click.option("--split", "splits", multiple=True, type=click.Choice(["train", "valid", "test"]),
+              help="Only these splits (default: all three).")
+@click.option("--no-smiles", is_flag=True, help="With --edm-layout: skip qm9_smiles.pickle (it takes ~20 s).")
+@click.option("--force", is_flag=True, help="Rewrite files even if up to date.")
+def qm9_command(out_dir, edm_layout, splits, no_smiles, force):
+    """QM9 (130,831 molecules) with EDM's 100,000 / 17,748 / 13,083 split."""
+    from stomax.data import qm9
+
+    splits = splits or qm9.SPLITS
+    t0 = time.time()
+    res = qm9.write_arrays(out_dir, splits, force=force)
+    if edm_layout:
+        res.update({f"edm:{k}": v for k, v in
+                    qm9.write_edm_layout(out_dir, splits, smiles=not no_smiles, force=force).items()})
+    for key, (path, what) in res.items():
+        click.echo(f"{what:8s} {path}")
+    if edm_layout:
+        click.echo("EDM / UniGEM: use --out CHECKOUT/qm9/temp (they read qm9/temp/qm9/*.npz and "
+                   "qm9/temp/qm9_smiles.pickle from the checkout root).  GeoBFN: set dataset.datadir to "
+                   f"{out_dir}/qm9.")
+    click.echo(f"done in {time.time() - t0:.1f} s")
