@@ -1,0 +1,126 @@
+"""``stomax bench``: samplers x model x seeds -> shards -> merged metrics table and figure.
+
+The lead's ``stomax/cli.py`` registers :data:`bench_command` as ``stomax bench``; it also runs
+as ``python -m stomax.bench``.
+"""
+from __future__ import annotations
+
+import click
+
+from ..errors import StomaxError
+from .runner import (DEFAULT_BATCH_SIZE, DEFAULT_N_SAMPLES, DEFAULT_SAMPLERS, DEFAULT_STEPS,
+                     render_report, run_bench)
+
+_EPILOG = """\b
+Examples:
+  stomax bench                                   # embedded model: default vs stomax vs ddim
+  stomax bench --samplers interp --param p_prime=0,0.25,0.5,0.75,1 \\
+               --param p_double_prime=0,0.25,0.5,0.75 --out sweep   # Fig. 1 -> sweep/interp.png
+  stomax bench --model edm:outputs/edm_qm9 --checkout ~/e3_diffusion_for_molecules \\
+               --steps 50,100,1000 --n-samples 10000 --seeds 0-2 --executor ray
+  stomax bench report --out sweep                # re-render tables / plots from the shards
+"""
+
+
+def _device(value: str) -> str:
+    if value != "auto":
+        return value
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def _fail(exc: Exception):
+    raise click.ClickException(str(exc)) from exc
+
+
+@click.group("bench", invoke_without_command=True, epilog=_EPILOG,
+             context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.option("--model", default="embedded", show_default=True,
+              help="embedded, or edm:PATH / unigem:PATH / geobfn:PATH (PATH = the upstream "
+                   "model/output directory).")
+@click.option("--checkout", type=click.Path(file_okay=False), default=None,
+              help="Upstream repository root [default: $STOMAX_<NAME>_REPO].")
+@click.option("--samplers", default=DEFAULT_SAMPLERS, show_default=True,
+              help="Comma list of sampler names, optionally with fixed parameters: "
+                   "'default,stomax,interp(p_prime=0.5)'.")
+@click.option("--param", "params", multiple=True, metavar="K=V1[,V2...]",
+              help="Sweep a sampler parameter (a comma list is a grid; several --param make a "
+                   "product; p_prime and p_double_prime are joined, not multiplied). Applies to "
+                   "the samplers that take it.")
+@click.option("--steps", default=DEFAULT_STEPS, show_default=True,
+              help="Comma list of step counts ('native' = the model's own grid).")
+@click.option("--n-samples", type=click.IntRange(min=1), default=DEFAULT_N_SAMPLES, show_default=True,
+              help="Molecules per seed and row.")
+@click.option("--seeds", default="0", show_default=True, help="Comma list or range A-B.")
+@click.option("--batch-size", type=click.IntRange(min=1), default=DEFAULT_BATCH_SIZE, show_default=True,
+              help="Molecules per network call (does not change the samples).")
+@click.option("--shard-size", type=click.IntRange(min=1), default=None,
+              help="Molecules per shard on disk (the unit of resume) [default: 100].")
+@click.option("--out", type=click.Path(file_okay=False), default=None,
+              help="Output directory; rerun with the same --out to resume "
+                   "[default: ./stomax-bench/<model>-<config hash>].")
+@click.option("--dataset", type=click.Choice(["qm9", "geom"]), default=None,
+              help="Dataset of the evaluator [default: the model's].")
+@click.option("--protocol", type=click.Choice(["edm", "revisited"]), default="edm", show_default=True,
+              help="Evaluation protocol.")
+@click.option("--novelty/--no-novelty", default=False, show_default=True,
+              help="Also report novelty against the QM9 training SMILES.")
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+              help="local: this process; ray: one Ray task per shard (pip install 'stomax[ray]').")
+@click.option("--device", default="auto", show_default=True, help="cpu, cuda, cuda:1 or auto.")
+@click.option("--ray-address", default=None, help="Ray cluster to join [default: $RAY_ADDRESS, "
+                                                   "else a local Ray].")
+@click.option("--ray-num-cpus", type=click.IntRange(min=1), default=None,
+              help="CPUs of a local Ray started for this run.")
+@click.option("--plugin", "plugins", multiple=True, metavar="MODULE|FILE.py",
+              help="Load an extra stomax plugin (adapter or sampler) that is not installed.")
+@click.option("--report-only", is_flag=True, help="Only re-render the reports from the shards in --out.")
+@click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bars.")
+@click.pass_context
+def bench_command(ctx, model, checkout, samplers, params, steps, n_samples, seeds, batch_size,
+                  shard_size, out, dataset, protocol, novelty, executor, device, ray_address,
+                  ray_num_cpus, plugins, report_only, progress):
+    """Benchmark samplers on a trained model: the paper's table (and Fig. 1 for
+    interpolation sweeps), from resumable shards.
+
+    Every (sampler, parameters, steps, seed, chunk of molecules) is one shard on disk
+    (samples + manifest); a killed run resumes where it stopped when rerun with the same
+    --out, and a changed configuration in that --out is refused.
+    """
+    if ctx.invoked_subcommand is not None:
+        return
+    try:
+        if report_only:
+            if out is None:
+                raise click.UsageError("--report-only needs --out DIR")
+            render_report(out, protocol=protocol, novelty=novelty, plugins=plugins,
+                          progress=progress, echo=click.echo)
+            return
+        run_bench(model=model, checkout=checkout, samplers=samplers, params=params, steps=steps,
+                  n_samples=n_samples, seeds=seeds, batch_size=batch_size, shard_size=shard_size,
+                  out=out, dataset=dataset, protocol=protocol, executor=executor,
+                  device=_device(device), plugins=plugins, ray_address=ray_address,
+                  ray_num_cpus=ray_num_cpus, novelty=novelty, progress=progress, echo=click.echo)
+    except StomaxError as exc:
+        _fail(exc)
+
+
+@bench_command.command("report")
+@click.option("--out", type=click.Path(file_okay=False, exists=True), required=True,
+              help="A bench output directory.")
+@click.option("--protocol", type=click.Choice(["edm", "revisited"]), default="edm", show_default=True)
+@click.option("--novelty/--no-novelty", default=False, show_default=True)
+@click.option("--plugin", "plugins", multiple=True, metavar="MODULE|FILE.py")
+@click.option("--progress/--no-progress", default=True, show_default=True)
+def report_command(out, protocol, novelty, plugins, progress):
+    """Re-render results.{md,csv,json} and the figure from the shards in --out (no sampling;
+    an unfinished run is reported with its incomplete rows marked)."""
+    try:
+        render_report(out, protocol=protocol, novelty=novelty, plugins=plugins, progress=progress,
+                      echo=click.echo)
+    except StomaxError as exc:
+        _fail(exc)
+
+
+main = bench_command

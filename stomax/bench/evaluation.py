@@ -1,0 +1,110 @@
+"""Merging a cell's shards and scoring them with the shared evaluator.
+
+Metrics are computed on the *merged* molecules of a cell (all seeds, all shards): uniqueness is
+over the whole set, never averaged per shard.  With several seeds, each seed's metrics are
+computed too (their spread goes into the table as +- std).  Scores are cached next to the
+shards, keyed by the shards' sha256 and the evaluation settings.
+"""
+from __future__ import annotations
+
+import json
+from typing import Sequence
+
+import numpy as np
+
+from .grid import config_hash
+from .store import BenchStoreError, ShardRef, Store, write_json_atomic
+
+METRIC_KEYS = ("atom_stability", "mol_stability", "validity", "uniqueness", "valid_and_unique",
+               "novelty", "n_molecules", "n_atoms", "dataset", "protocol", "stomax_version")
+RATE_KEYS = ("atom_stability", "mol_stability", "validity", "uniqueness", "valid_and_unique", "novelty")
+
+
+def merge_arrays(parts: Sequence[dict]) -> dict:
+    """Concatenate molecule arrays of different padded widths N (pads with masked zeros)."""
+    if not parts:
+        return {"positions": np.zeros((0, 1, 3), np.float32), "atom_types": np.zeros((0, 1), np.int64),
+                "node_mask": np.zeros((0, 1), bool)}
+    N = max(p["positions"].shape[1] for p in parts)
+    out = {}
+    for key, fill in (("positions", 0.0), ("atom_types", 0), ("node_mask", False), ("charges", 0)):
+        if key == "charges" and not all("charges" in p for p in parts):
+            continue
+        arrs = []
+        for p in parts:
+            a = np.asarray(p[key])
+            pad = [(0, 0), (0, N - a.shape[1])] + [(0, 0)] * (a.ndim - 2)
+            arrs.append(np.pad(a, pad, constant_values=fill) if N != a.shape[1] else a)
+        out[key] = np.concatenate(arrs, axis=0)
+    return out
+
+
+def score(arrays: dict, *, dataset: str, protocol: str, reference_smiles=None) -> dict:
+    try:
+        from ..evaluate import evaluate
+    except ImportError as exc:  # pragma: no cover - the evaluator ships with stomax
+        raise BenchStoreError(f"the shared evaluator stomax.evaluate cannot be imported: {exc}") from exc
+    rep = evaluate(arrays["positions"], arrays["atom_types"], arrays["node_mask"], dataset=dataset,
+                   protocol=protocol, reference_smiles=reference_smiles)
+    m = dict(rep.metrics)
+    return {k: m.get(k) for k in METRIC_KEYS}
+
+
+def _std(values) -> float | None:
+    vals = [v for v in values if v is not None]
+    if len(vals) < 2:
+        return None
+    return float(np.std(vals, ddof=1))
+
+
+def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, protocol: str,
+                  reference_smiles=None, reference_id: str | None = None,
+                  allow_partial: bool = True) -> dict:
+    """Score the finished shards among ``refs`` (one cell).  Returns ``{"metrics", "per_seed",
+    "std", "n", "n_expected", "complete", "sampling_seconds", "env", "model_info"}``."""
+    done = [r for r in refs if store.manifest(r) is not None]
+    complete = len(done) == len(refs)
+    n_expected = sum(r.count for r in refs)
+    if not done or (not complete and not allow_partial):
+        return {"metrics": None, "per_seed": {}, "std": {}, "n": 0, "n_expected": n_expected,
+                "complete": False, "sampling_seconds": 0.0, "env": None, "model_info": None}
+    manifests = [store.manifest(r) for r in done]
+    cache_key = config_hash({"shas": [m["samples_sha256"] for m in manifests], "dataset": dataset,
+                             "protocol": protocol, "reference": reference_id,
+                             "version": _version()})
+    cache = store.shard_dir(refs[0].cell_key) / "metrics.json"
+    if cache.exists():
+        try:
+            cached = json.loads(cache.read_text())
+            if cached.get("cache_key") == cache_key:
+                return cached["result"]
+        except (ValueError, KeyError):
+            pass
+    by_seed: dict[int, list[dict]] = {}
+    for r in done:
+        arrays, _ = store.load_shard(r)
+        by_seed.setdefault(r.seed, []).append((r.first_index, arrays))
+    seeds = sorted(by_seed)
+    merged_parts = []
+    per_seed = {}
+    for s in seeds:
+        parts = [a for _, a in sorted(by_seed[s], key=lambda x: x[0])]
+        merged_parts.extend(parts)
+        if len(seeds) > 1:
+            per_seed[str(s)] = score(merge_arrays(parts), dataset=dataset, protocol=protocol,
+                                     reference_smiles=reference_smiles)
+    metrics = score(merge_arrays(merged_parts), dataset=dataset, protocol=protocol,
+                    reference_smiles=reference_smiles)
+    std = {k: _std([per_seed[s].get(k) for s in per_seed]) for k in RATE_KEYS} if per_seed else {}
+    result = {"metrics": metrics, "per_seed": per_seed, "std": std,
+              "n": sum(r.count for r in done), "n_expected": n_expected, "complete": complete,
+              "sampling_seconds": round(sum(m["timing"]["seconds"] for m in manifests), 3),
+              "env": manifests[0].get("env"), "model_info": manifests[0].get("model_info")}
+    write_json_atomic(cache, {"cache_key": cache_key, "result": result})
+    return result
+
+
+def _version() -> str:
+    import stomax
+
+    return stomax.__version__

@@ -1,0 +1,125 @@
+"""Executors: who runs the shards.  ``local`` (default): this process, one shard after another,
+the model loaded once.  ``ray``: one Ray task per shard (``num_gpus=1`` per task when the
+cluster has GPUs), each worker loading the model once.  Both run
+:func:`stomax.bench.worker.run_shard`, so they write the same files; there is no scheduler of
+our own beyond Ray's.
+"""
+from __future__ import annotations
+
+import os
+from typing import Callable, Sequence
+
+from .grid import BenchConfigError
+
+EXECUTORS = ("local", "ray")
+RAY_INSTALL_HINT = ("--executor ray needs Ray, which is an optional extra: "
+                    "pip install 'stomax[ray]'   (or: pip install 'ray>=2.9')")
+
+
+def _bar(total: int, desc: str, enabled: bool):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit="mol", disable=not enabled, dynamic_ncols=True,
+                leave=True, smoothing=0.1)
+
+
+def run_local(tasks: Sequence[dict], adapter, model, *, progress: bool = True,
+              labels: dict[str, str] | None = None, on_done: Callable[[dict], None] | None = None) -> list[dict]:
+    """Run ``tasks`` here, in order.  A kill loses at most the shard in flight."""
+    from .worker import run_shard
+
+    labels = labels or {}
+    total = sum(t["ref"]["count"] for t in tasks)
+    manifests = []
+    with _bar(total, "sampling", progress) as bar:
+        for task in tasks:
+            seen = [0]
+
+            def tick(k: int, _seen=seen) -> None:
+                k = min(int(k), task["ref"]["count"])
+                if k > _seen[0]:
+                    bar.update(k - _seen[0])
+                    _seen[0] = k
+
+            bar.set_postfix_str(f"{labels.get(task['ref']['cell_key'], '')} seed {task['ref']['seed']}",
+                                refresh=False)
+            m = run_shard(adapter, model, task, progress=tick)
+            tick(task["ref"]["count"])
+            manifests.append(m)
+            if on_done is not None:
+                on_done(m)
+    return manifests
+
+
+# --------------------------------------------------------------------------- ray
+
+_WORKER_MODELS: dict = {}
+
+
+def _ray_worker(task: dict, plugins: list, device: str) -> dict:
+    """Body of one Ray task (runs in a Ray worker process)."""
+    from ..plugins import get_adapter
+    from .worker import load_plugins, run_shard
+
+    load_plugins(plugins)
+    m = task["model"]
+    key = (m["adapter"], m.get("path"), m.get("checkout"), device)
+    if key not in _WORKER_MODELS:
+        adapter = get_adapter(m["adapter"])
+        _WORKER_MODELS[key] = (adapter, adapter.load_model(m.get("path"), m.get("checkout"), device))
+    adapter, model = _WORKER_MODELS[key]
+    task = {**task, "device": device}
+    return run_shard(adapter, model, task)
+
+
+def import_ray():
+    try:
+        import ray  # noqa: F401
+    except ImportError as exc:
+        raise BenchConfigError(RAY_INSTALL_HINT) from exc
+    return ray
+
+
+def run_ray(tasks: Sequence[dict], *, plugins: Sequence[str] = (), address: str | None = None,
+            num_cpus: int | None = None, progress: bool = True,
+            on_done: Callable[[dict], None] | None = None) -> list[dict]:
+    """Run ``tasks`` as Ray tasks.  Connects to ``address`` (or ``RAY_ADDRESS``) when given,
+    else starts a local Ray with ``num_cpus``.  Shards finished before an error stay on disk."""
+    ray = import_ray()
+    started_here = False
+    if not ray.is_initialized():
+        address = address or os.environ.get("RAY_ADDRESS") or None
+        kw = {"include_dashboard": False, "log_to_driver": True}
+        if address is None and num_cpus is not None:
+            kw["num_cpus"] = int(num_cpus)
+        ray.init(address=address, **kw)
+        started_here = True
+    try:
+        gpus = float(ray.cluster_resources().get("GPU", 0))
+        if gpus >= 1:
+            remote = ray.remote(num_gpus=1, num_cpus=1)(_ray_worker)
+            device = "cuda"
+        else:
+            remote = ray.remote(num_cpus=1)(_ray_worker)
+            device = "cpu"
+        pending = {remote.remote(dict(t), list(plugins), device): t for t in tasks}
+        manifests = []
+        with _bar(sum(t["ref"]["count"] for t in tasks), f"sampling (ray, {device})", progress) as bar:
+            try:
+                while pending:
+                    ready, _ = ray.wait(list(pending), num_returns=1)
+                    for r in ready:
+                        t = pending.pop(r)
+                        m = ray.get(r)
+                        bar.update(t["ref"]["count"])
+                        manifests.append(m)
+                        if on_done is not None:
+                            on_done(m)
+            except BaseException:
+                for r in pending:
+                    ray.cancel(r, force=True)
+                raise
+        return manifests
+    finally:
+        if started_here:
+            ray.shutdown()

@@ -1,0 +1,305 @@
+"""The bench grid: parsing ``--samplers`` / ``--param`` / ``--steps``, expanding them into cells,
+and hashing configurations.
+
+A *cell* is one (model, sampler, sampler parameters, steps) combination: one row of the table.
+Its samples come from every seed of the run.  ``--param K=V1,V2`` is a grid over the values;
+several ``--param`` make a product.  A parameter applies only to the samplers that take it
+(``temperature`` to all of them, ``p_prime`` only to ``interp``); ``p_prime`` and
+``p_double_prime`` are the two interpolation *axes*: their values are joined, not multiplied, so
+``--samplers interp --param p_prime=0,0.5,1 --param p_double_prime=0,0.5`` gives five cells.
+"""
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+import re
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Sequence
+
+from ..errors import SamplerValueError
+
+#: groups of parameters that are alternative axes of one sampler (joined, not multiplied)
+EXCLUSIVE_AXES: tuple[tuple[str, ...], ...] = (("p_prime", "p_double_prime"),)
+#: parameters the bench sets itself; a user may not sweep them
+RESERVED_PARAMS = ("rng", "seed")
+
+
+class BenchConfigError(SamplerValueError):
+    """A bench argument (sampler list, parameter sweep, steps, model) is malformed."""
+
+
+# --------------------------------------------------------------------------- hashing
+
+def canonical(obj: Any) -> Any:
+    """``obj`` as plain JSON types with floats that hash the same whatever produced them."""
+    if isinstance(obj, dict):
+        return {str(k): canonical(v) for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))}
+    if isinstance(obj, (list, tuple)):
+        return [canonical(v) for v in obj]
+    if isinstance(obj, bool) or obj is None or isinstance(obj, str):
+        return obj
+    if isinstance(obj, int):
+        return int(obj)
+    if isinstance(obj, float):
+        return float(obj)
+    if hasattr(obj, "item"):  # numpy / torch scalars
+        return canonical(obj.item())
+    return str(obj)
+
+
+def canonical_json(obj: Any) -> str:
+    return json.dumps(canonical(obj), sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def config_hash(obj: Any, n: int = 16) -> str:
+    """Short sha256 of the canonical JSON of ``obj``."""
+    return hashlib.sha256(canonical_json(obj).encode()).hexdigest()[:n]
+
+
+# --------------------------------------------------------------------------- parsing
+
+def parse_value(text: str) -> Any:
+    """``"0.5"`` -> 0.5, ``"3"`` -> 3, ``"true"`` -> True, ``"none"`` -> None, else the string."""
+    t = text.strip()
+    low = t.lower()
+    if low in ("true", "yes"):
+        return True
+    if low in ("false", "no"):
+        return False
+    if low in ("none", "null"):
+        return None
+    try:
+        return int(t)
+    except ValueError:
+        pass
+    try:
+        v = float(t)
+    except ValueError:
+        return t
+    if not math.isfinite(v):
+        raise BenchConfigError(f"parameter value {text!r} is not finite")
+    return v
+
+
+def split_top(text: str, sep: str = ",") -> list[str]:
+    """Split on ``sep`` outside parentheses: ``"a,interp(p_prime=0.5,var=sde)"`` -> 2 parts."""
+    out, depth, cur = [], 0, []
+    for ch in text:
+        if ch == "(":
+            depth += 1
+        elif ch == ")":
+            depth -= 1
+            if depth < 0:
+                raise BenchConfigError(f"unbalanced ')' in {text!r}")
+        if ch == sep and depth == 0:
+            out.append("".join(cur))
+            cur = []
+        else:
+            cur.append(ch)
+    if depth:
+        raise BenchConfigError(f"unbalanced '(' in {text!r}")
+    out.append("".join(cur))
+    return [p.strip() for p in out if p.strip()]
+
+
+def parse_param(text: str) -> tuple[str, list[Any]]:
+    """``"p_prime=0,0.5,1"`` -> ``("p_prime", [0, 0.5, 1])``."""
+    if "=" not in text:
+        raise BenchConfigError(f"--param expects KEY=V1[,V2,...], got {text!r}")
+    key, _, values = text.partition("=")
+    key = key.strip()
+    if not key.isidentifier():
+        raise BenchConfigError(f"--param {text!r}: {key!r} is not a parameter name")
+    if key in RESERVED_PARAMS:
+        raise BenchConfigError(f"--param {key}: the bench sets {key!r} itself "
+                               "(per-molecule noise from --seeds)")
+    vals = [parse_value(v) for v in values.split(",") if v.strip()]
+    if not vals:
+        raise BenchConfigError(f"--param {text!r} has no values")
+    # keep the order the user gave, drop repeats
+    seen, uniq = set(), []
+    for v in vals:
+        k = canonical_json(v)
+        if k not in seen:
+            seen.add(k)
+            uniq.append(v)
+    return key, uniq
+
+
+def parse_sampler_item(text: str) -> tuple[str, dict[str, Any]]:
+    """``"stomax"`` or ``"interp(p_prime=0.5,var=sde)"`` -> (name, fixed params)."""
+    text = text.strip()
+    if "(" not in text:
+        return text, {}
+    if not text.endswith(")"):
+        raise BenchConfigError(f"sampler {text!r}: expected NAME or NAME(K=V,...)")
+    name, _, inner = text[:-1].partition("(")
+    params = {}
+    for part in split_top(inner):
+        k, vals = parse_param(part)
+        if len(vals) != 1:
+            raise BenchConfigError(f"sampler {text!r}: one value per inline parameter")
+        params[k] = vals[0]
+    return name.strip(), params
+
+
+def parse_samplers(text: str | Sequence[str]) -> list[tuple[str, dict[str, Any]]]:
+    items = split_top(text) if isinstance(text, str) else [t for s in text for t in split_top(s)]
+    if not items:
+        raise BenchConfigError("--samplers is empty")
+    return [parse_sampler_item(t) for t in items]
+
+
+def parse_steps(text: str | int | Sequence | None) -> list[int | None]:
+    """``"50,100"`` -> [50, 100]; ``"native"`` -> [None] (the model's own grid)."""
+    if text is None:
+        return [None]
+    if isinstance(text, int):
+        return [int(text)]
+    parts = split_top(text) if isinstance(text, str) else [str(t) for t in text]
+    out: list[int | None] = []
+    for p in parts:
+        if str(p).lower() in ("native", "none", "default"):
+            out.append(None)
+            continue
+        try:
+            k = int(p)
+        except ValueError:
+            raise BenchConfigError(f"--steps expects integers or 'native', got {p!r}") from None
+        if k < 1:
+            raise BenchConfigError(f"--steps must be >= 1, got {k}")
+        out.append(k)
+    return list(dict.fromkeys(out))
+
+
+def parse_seeds(text: str | Sequence[int] | int) -> list[int]:
+    """``"0,1,2"`` or ``"0-4"`` (inclusive range) -> list of ints."""
+    if isinstance(text, int):
+        return [text]
+    if not isinstance(text, str):
+        return [int(s) for s in text]
+    seeds: list[int] = []
+    for p in split_top(text):
+        m = re.fullmatch(r"(\d+)-(\d+)", p)
+        if m:
+            lo, hi = int(m.group(1)), int(m.group(2))
+            if hi < lo:
+                raise BenchConfigError(f"--seeds range {p!r} is empty")
+            seeds.extend(range(lo, hi + 1))
+            continue
+        try:
+            seeds.append(int(p))
+        except ValueError:
+            raise BenchConfigError(f"--seeds expects integers or ranges A-B, got {p!r}") from None
+    if not seeds:
+        raise BenchConfigError("--seeds is empty")
+    return list(dict.fromkeys(seeds))
+
+
+# --------------------------------------------------------------------------- cells
+
+@dataclass(frozen=True)
+class Cell:
+    """One row of the table: a sampler with fixed parameters at one step count."""
+
+    sampler: str
+    params: dict = field(default_factory=dict, hash=False)
+    steps: int | None = None
+    #: the key recorded in an existing run's bench.json (reports reuse it as is)
+    stored_key: str | None = field(default=None, compare=False)
+
+    def spec(self) -> dict:
+        """What identifies the cell: the built sampler's own description (so ``p_prime=0`` and
+        ``p_prime=0.0`` are one cell) and the step count."""
+        smp = self.build_sampler(None)
+        if hasattr(smp, "config"):
+            conf = {k: v for k, v in smp.config().items() if k not in ("seed", "rng")}
+        else:  # a third-party sampler object without config()
+            conf = {"name": self.sampler, "params": self.params}
+        return {"sampler": self.sampler, "sampler_config": canonical(conf), "steps": self.steps}
+
+    def key(self) -> str:
+        if self.stored_key:
+            return self.stored_key
+        return config_hash(self.spec(), 12)
+
+    def label(self) -> str:
+        smp = self.build_sampler(None)
+        return smp.label() if hasattr(smp, "label") else self.sampler
+
+    def build_sampler(self, seed: int | None = None):
+        """The :class:`stomax.Sampler` of this cell, with per-molecule noise."""
+        import stomax
+        from ..plugins import sampler_specs
+
+        spec = sampler_specs().get(self.sampler)
+        extra = {}
+        if spec is not None and (not spec.params or "rng" in spec.params):
+            extra["rng"] = "per_molecule"
+            if seed is not None:
+                extra["seed"] = int(seed)
+        return stomax.sampler(self.sampler, **self.params, **extra)
+
+
+def _axes_for(name: str, spec_params: Iterable[str] | None,
+              sweeps: Sequence[tuple[str, list[Any]]]) -> list[dict]:
+    """All parameter dicts of sampler ``name`` under ``sweeps``."""
+    accepted = set(spec_params or ())
+    mine = [(k, v) for k, v in sweeps if k in accepted]
+    exclusive = [g for g in EXCLUSIVE_AXES if any(k in g for k, _ in mine)]
+    plain = [(k, v) for k, v in mine if not any(k in g for g in exclusive)]
+    combos: list[dict] = [{}]
+    for group in exclusive:
+        alts = [{k: x} for k, vals in mine if k in group for x in vals]
+        combos = [{**c, **a} for c in combos for a in alts]
+    for k, vals in plain:
+        combos = [{**c, k: x} for c in combos for x in vals]
+    return combos
+
+
+def expand(samplers: Sequence[tuple[str, dict]], sweeps: Sequence[tuple[str, list[Any]]],
+           steps: Sequence[int | None]) -> list[Cell]:
+    """Every cell of the grid, in a stable order (samplers as given, then params, then steps).
+
+    Each sampler is built once here so a bad name or value fails before anything runs.
+    """
+    from ..plugins import sampler_specs
+
+    specs = sampler_specs()
+    keys = [k for k, _ in sweeps]
+    dup = sorted({k for k in keys if keys.count(k) > 1})
+    if dup:
+        raise BenchConfigError(f"--param {', '.join(dup)} given more than once; "
+                               "give all values in one --param K=V1,V2,...")
+    used: set[str] = set()
+    cells: list[Cell] = []
+    for name, fixed in samplers:
+        if name not in specs:
+            raise BenchConfigError(f"unknown sampler {name!r}; known samplers: {', '.join(sorted(specs))}")
+        accepted = specs[name].params or {}
+        bad = sorted(set(fixed) - set(accepted)) if accepted else []
+        if bad:
+            raise BenchConfigError(f"sampler {name!r} takes no parameter {', '.join(bad)}; "
+                                   f"its parameters are: {', '.join(accepted)}")
+        for combo in _axes_for(name, accepted, [(k, v) for k, v in sweeps if k not in fixed]):
+            used.update(combo)
+            params = {**fixed, **combo}
+            for k in steps:
+                cells.append(Cell(name, canonical(params), k))
+    unused = [k for k in keys if k not in used]
+    if unused:
+        raise BenchConfigError(f"--param {', '.join(unused)} is taken by none of the samplers "
+                               f"{', '.join(n for n, _ in samplers)}")
+    # validate (and de-duplicate) by building each sampler
+    out, seen = [], set()
+    for c in cells:
+        try:
+            c.build_sampler(0)
+        except Exception as exc:  # noqa: BLE001 - re-raised with the cell named
+            raise BenchConfigError(f"cell {c.sampler}{c.params or ''}: {exc}") from exc
+        if c.key() not in seen:
+            seen.add(c.key())
+            out.append(c)
+    return out

@@ -1,0 +1,87 @@
+"""The interpolation figure (the paper's Fig. 1): each metric against p' (StoMax -> Markov) and
+p'' (Markov -> DDIM), drawn with matplotlib's Agg backend as PNG.
+
+Left panel: ``interp(p_prime=...)`` from StoMax (p' = 0) to Markov (p' = 1); right panel:
+``interp(p_double_prime=...)`` from Markov (p'' = 1) to DDIM (p'' = 0), so Markov sits in the
+middle of the figure.  One figure per step count.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+from .plan import steps_label
+from .store import atomic_path
+
+METRICS = (("atom_stability", "atom stab."), ("mol_stability", "mol stab."),
+           ("validity", "valid"), ("valid_and_unique", "V*U"))
+AXES = (("p_prime", "p'  (0 = StoMax, 1 = Markov)"), ("p_double_prime", "p''  (1 = Markov, 0 = DDIM)"))
+
+
+def _interp_points(rows: Sequence[dict], axis: str, steps) -> list[tuple[float, dict]]:
+    pts = []
+    for r in rows:
+        if r["sampler"] != "interp" or r["steps"] != steps or axis not in r["params"]:
+            continue
+        if r.get("atom_stability") is None:
+            continue
+        pts.append((float(r["params"][axis]), r))
+    return sorted(pts, key=lambda p: p[0])
+
+
+def _with_shared_markov(panels: dict) -> dict:
+    """p' = 1 and p'' = 1 are the same sampler (Markov): show it on both panels."""
+    a, b = panels.get("p_prime", []), panels.get("p_double_prime", [])
+    if a and b:
+        if a[-1][0] == 1.0 and b[-1][0] != 1.0:
+            b = b + [(1.0, a[-1][1])]
+        elif b[-1][0] == 1.0 and a[-1][0] != 1.0:
+            a = a + [(1.0, b[-1][1])]
+    return {"p_prime": a, "p_double_prime": b}
+
+
+def draw_interpolation(rows: Sequence[dict], out_dir: Path, title: str = "") -> list[str]:
+    """Write ``interp[_<K>steps].png`` for every step count with an interpolation sweep; returns
+    the file names (relative to ``out_dir``)."""
+    steps_values = []
+    for r in rows:
+        if r["sampler"] == "interp" and r["steps"] not in steps_values:
+            steps_values.append(r["steps"])
+    if not steps_values:
+        return []
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    written = []
+    for steps in steps_values:
+        pts_by_axis = _with_shared_markov({a: _interp_points(rows, a, steps) for a, _ in AXES})
+        panels = [(a, lab, pts_by_axis[a]) for a, lab in AXES if pts_by_axis[a]]
+        if not panels:
+            continue
+        fig, axs = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 3.8), sharey=True,
+                                squeeze=False)
+        for ax, (axis, xlabel, pts) in zip(axs[0], panels):
+            xs = [x for x, _ in pts]
+            for key, name in METRICS:
+                ys = [100 * r[key] if r.get(key) is not None else float("nan") for _, r in pts]
+                err = [100 * ((r.get("std") or {}).get(key) or 0.0) for _, r in pts]
+                ax.errorbar(xs, ys, yerr=err if any(err) else None, marker="o", capsize=3, label=name)
+            ax.set_xlabel(xlabel)
+            ax.set_xlim(-0.05, 1.05)
+            if axis == "p_double_prime":
+                ax.invert_xaxis()
+            ax.grid(alpha=0.3)
+        axs[0][0].set_ylabel("%")
+        axs[0][-1].legend(loc="best", fontsize=8)
+        n = panels[0][2][0][1]["n"]
+        fig.suptitle((title + ": " if title else "") + f"{steps_label(steps)} steps, {n} molecules per point",
+                     fontsize=10)
+        fig.tight_layout()
+        name = "interp.png" if len(steps_values) == 1 else f"interp_{steps_label(steps)}steps.png"
+        with atomic_path(Path(out_dir) / name, suffix=".png") as tmp:
+            fig.savefig(tmp, dpi=120, format="png")
+        plt.close(fig)
+        written.append(name)
+    return written

@@ -1,0 +1,126 @@
+"""Result rows and their renderings: ``results.json``, ``results.md``, ``results.csv`` and the
+table printed to the terminal (the paper's layout: atom stab., mol stab., valid, V*U in %)."""
+from __future__ import annotations
+
+import csv
+import io
+from typing import Sequence
+
+from .grid import canonical_json
+from .plan import BenchPlan, steps_label
+from .store import Store, utcnow, write_json_atomic, write_text_atomic
+
+#: (column title, metric key) of the paper-style table
+TABLE_COLUMNS = (("Atom stab. (%)", "atom_stability"), ("Mol stab. (%)", "mol_stability"),
+                 ("Valid (%)", "validity"), ("V*U (%)", "valid_and_unique"))
+CSV_METRICS = ("atom_stability", "mol_stability", "validity", "uniqueness", "valid_and_unique",
+               "novelty", "n_molecules", "n_atoms")
+
+
+def hardware_label(env: dict | None) -> str:
+    if not env:
+        return "unknown hardware"
+    if env.get("gpu"):
+        return f"GPU {env['gpu']}"
+    cpu = env.get("cpu") or env.get("machine") or "CPU"
+    return f"CPU {cpu} ({env.get('torch_threads')} torch threads, {env.get('cpu_count')} cores)"
+
+
+def build_rows(plan: BenchPlan, store: Store, evaluated: dict[str, dict], labels: dict[str, str],
+               run_hash: str) -> list[dict]:
+    rows = []
+    for cell in plan.cells:
+        key = cell.key()
+        ev = evaluated[key]
+        m = ev["metrics"] or {}
+        row = {
+            "model": plan.model.label, "model_spec": plan.model.as_dict(),
+            "sampler": cell.sampler, "params": dict(cell.params), "label": labels[key],
+            "steps": cell.steps, "seeds": list(plan.seeds), "n": ev["n"],
+            "n_expected": ev["n_expected"], "complete": ev["complete"], "cell_key": key,
+            "run_hash": run_hash,
+        }
+        for k in ("atom_stability", "mol_stability", "validity", "uniqueness", "valid_and_unique",
+                  "novelty", "n_molecules", "n_atoms", "dataset", "protocol", "stomax_version"):
+            row[k] = m.get(k)
+        row["std"] = ev.get("std") or {}
+        row["per_seed"] = ev.get("per_seed") or {}
+        row["sampling_seconds"] = ev.get("sampling_seconds")
+        row["env"] = ev.get("env")
+        row["model_info"] = ev.get("model_info")
+        rows.append(row)
+    return rows
+
+
+def header(plan: BenchPlan, rows: Sequence[dict], protocol: str) -> str:
+    env = next((r["env"] for r in rows if r.get("env")), None)
+    steps = sorted({steps_label(r["steps"]) for r in rows}, key=lambda s: (s == "native", s.zfill(8)))
+    sha = (plan.model_info or {}).get("checkpoint_sha256")
+    model = plan.model.label + (f" (checkpoint {sha[:12]})" if sha else "")
+    seeds = len(plan.seeds)
+    return (f"{plan.dataset.upper()}, model {model}: {plan.n_samples} molecules x {seeds} "
+            f"seed{'s' if seeds != 1 else ''} per row, {', '.join(steps)} steps, "
+            f"{protocol} protocol, {hardware_label(env)}")
+
+
+def _pct(row: dict, key: str, with_std: bool) -> str:
+    v = row.get(key)
+    if v is None:
+        return "–"
+    s = f"{100 * v:.1f}"
+    sd = (row.get("std") or {}).get(key)
+    if with_std and sd is not None:
+        s += f" ± {100 * sd:.1f}"
+    return s
+
+
+def markdown(rows: Sequence[dict], title: str) -> str:
+    many_models = len({r["model"] for r in rows}) > 1
+    many_steps = len({steps_label(r["steps"]) for r in rows}) > 1
+    with_std = any(r.get("std") for r in rows)
+    cols = (["Model"] if many_models else []) + ["Sampler"] + (["Steps"] if many_steps else []) \
+        + [c for c, _ in TABLE_COLUMNS] + ["n"]
+    lines = [f"**{title}**", "", "| " + " | ".join(cols) + " |",
+             "|" + "|".join(["---"] * (len(cols) - len(TABLE_COLUMNS) - 1) + ["---:"] * (len(TABLE_COLUMNS) + 1)) + "|"]
+    partial = False
+    for r in rows:
+        cells = ([r["model"]] if many_models else []) + [r["label"]] \
+            + ([steps_label(r["steps"])] if many_steps else [])
+        cells += [_pct(r, k, with_std) for _, k in TABLE_COLUMNS]
+        n = str(r["n"])
+        if not r["complete"]:
+            n += f"/{r['n_expected']}*"
+            partial = True
+        cells.append(n)
+        lines.append("| " + " | ".join(cells) + " |")
+    if partial:
+        lines += ["", "\\* incomplete: only the finished shards are scored; rerun the same command to resume."]
+    if with_std:
+        lines += ["", "± : standard deviation over seeds; the value is computed on all seeds' molecules together."]
+    return "\n".join(lines) + "\n"
+
+
+def to_csv(rows: Sequence[dict]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["model", "sampler", "label", "params", "steps", "seeds", "n", "complete", *CSV_METRICS,
+                "dataset", "protocol", "stomax_version", "cell_key"])
+    for r in rows:
+        w.writerow([r["model"], r["sampler"], r["label"], canonical_json(r["params"]), steps_label(r["steps"]),
+                    " ".join(map(str, r["seeds"])), r["n"], r["complete"],
+                    *[("" if r.get(k) is None else r[k]) for k in CSV_METRICS],
+                    r.get("dataset"), r.get("protocol"), r.get("stomax_version"), r["cell_key"]])
+    return buf.getvalue()
+
+
+def write_reports(store: Store, plan: BenchPlan, rows: list[dict], *, run_hash: str, protocol: str,
+                  figures: Sequence[str] = ()) -> dict:
+    title = "stomax bench — " + header(plan, rows, protocol)
+    md = markdown(rows, title)
+    doc = {"stomax_version": rows[0].get("stomax_version") if rows else None, "run_hash": run_hash,
+           "generated": utcnow(), "header": title, "config": plan.config(), "protocol": protocol,
+           "figures": list(figures), "rows": rows}
+    write_json_atomic(store.root / "results.json", doc)
+    write_text_atomic(store.root / "results.md", md + "".join(f"\n![{f}]({f})\n" for f in figures))
+    write_text_atomic(store.root / "results.csv", to_csv(rows))
+    return {"markdown": md, "json": doc}

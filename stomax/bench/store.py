@@ -1,0 +1,260 @@
+"""The shard store: one directory per bench run (``--out``), written so that a crash at any
+moment leaves only complete shards behind.
+
+Layout::
+
+    OUT/bench.json                          run configuration and its hash (refuses a changed one)
+    OUT/shards/<cell key>/s<seed>_<first>_<count>.npz    samples (SPEC 3 molecule arrays)
+    OUT/shards/<cell key>/s<seed>_<first>_<count>.json   manifest, written last
+    OUT/results.{json,md,csv}, OUT/*.png     reports (re-rendered by ``stomax bench report``)
+
+Every file is written to a temporary name in the same directory, flushed, fsynced and moved
+into place with :func:`os.replace`; the manifest is written after its samples and records their
+sha256, so a shard counts as done exactly when its manifest exists and matches.
+"""
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from ..errors import StomaxError
+from .grid import canonical, canonical_json
+
+RUN_FILE = "bench.json"
+SHARD_DIR = "shards"
+FORMAT = 1
+ARRAY_KEYS = ("positions", "atom_types", "node_mask", "charges")
+
+
+class BenchStoreError(StomaxError, RuntimeError):
+    """The output directory holds another configuration, or a shard on disk is corrupt."""
+
+
+def utcnow() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+@contextlib.contextmanager
+def atomic_path(path: Path, suffix: str = "") -> Iterator[Path]:
+    """Yield a temporary path next to ``path`` (ending in ``suffix``); on success it is fsynced
+    and moved onto ``path`` with :func:`os.replace`, on failure removed."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp" + suffix, dir=path.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        with open(tmp_path, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp_path, path)
+        with contextlib.suppress(OSError):  # make the rename itself durable
+            dfd = os.open(path.parent, os.O_RDONLY)
+            try:
+                os.fsync(dfd)
+            finally:
+                os.close(dfd)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp_path.unlink()
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n")
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
+def write_molecules_npz(path: Path, arrays: dict) -> None:
+    """Molecule arrays file (SPEC 3) written atomically: through the evaluator's
+    ``stomax.evaluate.io.write_npz`` when it is installed, else numpy directly (same keys)."""
+    pos = np.asarray(arrays["positions"], dtype=np.float32)
+    types = np.asarray(arrays["atom_types"], dtype=np.int64)
+    mask = np.asarray(arrays["node_mask"], dtype=bool)
+    charges = arrays.get("charges")
+    charges = None if charges is None else np.asarray(charges)
+    with atomic_path(path, suffix=".npz") as tmp:
+        writer = None
+        try:
+            from stomax.evaluate.io import write_npz as writer  # type: ignore[no-redef]
+        except Exception:  # noqa: BLE001 - the evaluator is optional here
+            writer = None
+        if writer is not None:
+            writer(tmp, pos, types, mask, charges=charges)
+        else:
+            extra = {} if charges is None else {"charges": charges}
+            np.savez(tmp, positions=pos, atom_types=types, node_mask=mask, **extra)
+
+
+def read_molecules_npz(path: Path) -> dict:
+    with np.load(path, allow_pickle=False) as z:
+        out = {k: z[k] for k in ARRAY_KEYS if k in z.files}
+    missing = [k for k in ARRAY_KEYS[:3] if k not in out]
+    if missing:
+        raise BenchStoreError(f"{path}: no {', '.join(missing)} array")
+    return out
+
+
+# --------------------------------------------------------------------------- shards
+
+@dataclass(frozen=True)
+class ShardRef:
+    """Where one (cell, seed, chunk) shard lives."""
+
+    cell_key: str
+    seed: int
+    first_index: int
+    count: int
+
+    @property
+    def stem(self) -> str:
+        return f"s{self.seed}_{self.first_index:08d}_{self.count}"
+
+    def as_dict(self) -> dict:
+        return {"cell_key": self.cell_key, "seed": self.seed, "first_index": self.first_index,
+                "count": self.count}
+
+
+class Store:
+    """One bench output directory."""
+
+    def __init__(self, root: Path | str):
+        self.root = Path(root).expanduser()
+
+    # ------------------------------------------------------------ run config
+    @property
+    def run_file(self) -> Path:
+        return self.root / RUN_FILE
+
+    def read_run(self) -> dict | None:
+        if not self.run_file.exists():
+            return None
+        try:
+            return json.loads(self.run_file.read_text())
+        except ValueError as exc:
+            raise BenchStoreError(f"{self.run_file} is not valid JSON ({exc}); "
+                                  "remove it or choose another --out") from exc
+
+    def claim(self, run: dict, run_hash: str) -> dict:
+        """Record ``run`` in ``bench.json``, or check an existing record is the same run.
+
+        Raises :class:`BenchStoreError` naming the differences when ``--out`` already holds a
+        run with another configuration: results of two configurations are never mixed.
+        """
+        old = self.read_run()
+        if old is not None:
+            if old.get("run_hash") != run_hash:
+                diffs = describe_differences(old.get("config", {}), run.get("config", {}))
+                raise BenchStoreError(
+                    f"{self.root} already holds a bench run with another configuration "
+                    f"(config hash {old.get('run_hash')} there, {run_hash} now):\n  "
+                    + "\n  ".join(diffs or ["(the recorded configuration differs)"])
+                    + "\nUse a new --out directory, or rerun with the original arguments to "
+                      "resume; results of two configurations are never mixed.")
+            return old
+        record = {"format": FORMAT, "run_hash": run_hash, "created": utcnow(), **run}
+        self.root.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(self.run_file, record)
+        return record
+
+    # ------------------------------------------------------------ shards
+    def shard_dir(self, cell_key: str) -> Path:
+        return self.root / SHARD_DIR / cell_key
+
+    def paths(self, ref: ShardRef) -> tuple[Path, Path]:
+        d = self.shard_dir(ref.cell_key)
+        return d / (ref.stem + ".npz"), d / (ref.stem + ".json")
+
+    def clean_temporaries(self) -> int:
+        """Remove temporary files a killed run left behind; returns how many."""
+        n = 0
+        base = self.root / SHARD_DIR
+        if not base.exists():
+            return 0
+        for p in base.rglob(".*.tmp*"):
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
+                n += 1
+        return n
+
+    def manifest(self, ref: ShardRef) -> dict | None:
+        """The manifest of a finished shard, or None if the shard is not (completely) there."""
+        npz, man = self.paths(ref)
+        if not man.exists() or not npz.exists():
+            return None
+        try:
+            m = json.loads(man.read_text())
+        except ValueError:
+            return None
+        if m.get("shard") != ref.as_dict():
+            return None
+        return m
+
+    def is_done(self, ref: ShardRef, run_hash: str | None = None) -> bool:
+        m = self.manifest(ref)
+        return m is not None and (run_hash is None or m.get("run_hash") == run_hash)
+
+    def write_shard(self, ref: ShardRef, arrays: dict, manifest: dict) -> dict:
+        """Samples first, manifest (with the samples' sha256) last, both atomic."""
+        npz, man = self.paths(ref)
+        write_molecules_npz(npz, arrays)
+        manifest = dict(manifest)
+        manifest["shard"] = ref.as_dict()
+        manifest["samples_file"] = npz.name
+        manifest["samples_sha256"] = sha256_file(npz)
+        write_json_atomic(man, canonical(manifest))
+        return manifest
+
+    def load_shard(self, ref: ShardRef, verify: bool = True) -> tuple[dict, dict]:
+        m = self.manifest(ref)
+        npz, _ = self.paths(ref)
+        if m is None:
+            raise BenchStoreError(f"shard {npz} is missing or incomplete")
+        if verify and sha256_file(npz) != m.get("samples_sha256"):
+            raise BenchStoreError(f"{npz} does not match the sha256 its manifest records: the file "
+                                  "was changed after it was written; delete it and its .json to "
+                                  "resample it")
+        arrays = read_molecules_npz(npz)
+        if len(arrays["positions"]) != ref.count:
+            raise BenchStoreError(f"{npz} holds {len(arrays['positions'])} molecules, "
+                                  f"its name says {ref.count}")
+        return arrays, m
+
+
+def describe_differences(old: Any, new: Any, prefix: str = "") -> list[str]:
+    """Human-readable list of the keys where two configuration dicts differ."""
+    out: list[str] = []
+    if isinstance(old, dict) and isinstance(new, dict):
+        for k in sorted(set(old) | set(new)):
+            p = f"{prefix}.{k}" if prefix else str(k)
+            if k not in old:
+                out.append(f"{p}: not set before, now {canonical_json(new[k])}")
+            elif k not in new:
+                out.append(f"{p}: was {canonical_json(old[k])}, now not set")
+            else:
+                out.extend(describe_differences(old[k], new[k], p))
+        return out
+    if canonical_json(old) != canonical_json(new):
+        out.append(f"{prefix or 'config'}: was {canonical_json(old)}, now {canonical_json(new)}")
+    return out

@@ -1,0 +1,128 @@
+"""Sample one shard and write it: the unit of work every executor runs.
+
+A task is a plain JSON-able dict (it crosses process and machine boundaries for Ray)::
+
+    {"ref": {cell_key, seed, first_index, count}, "cell": {sampler, params, steps},
+     "run_hash": ..., "model": {adapter, path, checkout}, "model_info": {...},
+     "out": "/abs/out/dir", "batch_size": 100, "device": "cpu"}
+"""
+from __future__ import annotations
+
+import os
+import platform
+import time
+from typing import Any, Callable
+
+import numpy as np
+
+from .grid import Cell, canonical
+from .store import ARRAY_KEYS, BenchStoreError, ShardRef, Store, utcnow
+
+#: describe_model() keys that must agree between the driver and every worker
+IDENTITY_KEYS = ("checkpoint_sha256", "upstream_commit", "dataset")
+
+
+def environment(device: str = "cpu") -> dict:
+    """Versions and hardware, for the manifest and the table header."""
+    import torch
+
+    import stomax
+
+    env = {"stomax": stomax.__version__, "python": platform.python_version(),
+           "torch": torch.__version__, "numpy": np.__version__, "platform": platform.platform(),
+           "machine": platform.machine(), "cpu": _cpu_name(), "cpu_count": os.cpu_count(),
+           "torch_threads": torch.get_num_threads(), "device": device, "host": platform.node()}
+    if str(device).startswith("cuda") and torch.cuda.is_available():
+        idx = torch.device(device).index or 0
+        env["gpu"] = torch.cuda.get_device_name(idx)
+    return env
+
+
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def load_plugins(plugins) -> None:
+    """Import extra plugin modules / files given with ``--plugin`` (in every worker too)."""
+    from .plugins import import_plugin
+
+    for p in plugins or ():
+        import_plugin(p)
+
+
+def check_arrays(out: Any, count: int, adapter_name: str) -> dict:
+    """The adapter's output, checked against the bench contract (SPEC 3 molecule arrays)."""
+    if not isinstance(out, dict):
+        raise BenchStoreError(f"adapter {adapter_name!r}: sample_molecules returned "
+                              f"{type(out).__name__}, expected a dict of arrays")
+    missing = [k for k in ARRAY_KEYS[:3] if k not in out]
+    if missing:
+        raise BenchStoreError(f"adapter {adapter_name!r}: sample_molecules returned no "
+                              f"{', '.join(missing)}")
+    arrays = {k: np.asarray(out[k]) for k in ARRAY_KEYS if out.get(k) is not None}
+    pos, types, mask = arrays["positions"], arrays["atom_types"], arrays["node_mask"]
+    if pos.ndim != 3 or pos.shape[-1] != 3 or types.shape != pos.shape[:2] or mask.shape != pos.shape[:2]:
+        raise BenchStoreError(f"adapter {adapter_name!r}: expected positions (M, N, 3), atom_types "
+                              f"and node_mask (M, N); got {pos.shape}, {types.shape}, {mask.shape}")
+    if pos.shape[0] != count:
+        raise BenchStoreError(f"adapter {adapter_name!r}: asked for {count} molecules, got {pos.shape[0]}")
+    return arrays
+
+
+def run_shard(adapter, model, task: dict, *, progress: Callable[[int], None] | None = None) -> dict:
+    """Sample the shard ``task`` describes with ``adapter`` / ``model`` and store it.
+
+    Returns its manifest.  A shard already on disk (same run hash) is not sampled again.
+    """
+    from ..noise import molecule_seed
+
+    store = Store(task["out"])
+    ref = ShardRef(**task["ref"])
+    done = store.manifest(ref)
+    if done is not None and done.get("run_hash") == task["run_hash"]:
+        if progress is not None:
+            progress(ref.count)
+        return done
+    info = canonical(adapter.describe_model(model) or {})
+    expected = task.get("model_info") or {}
+    for k in IDENTITY_KEYS:
+        if expected.get(k) != info.get(k):
+            raise BenchStoreError(
+                f"this worker's model has {k}={info.get(k)!r} but the run was planned with "
+                f"{expected.get(k)!r}: every worker must load the same checkpoint")
+    c = task["cell"]
+    cell = Cell(c["sampler"], c.get("params") or {}, c.get("steps"))
+    sampler = cell.build_sampler(ref.seed)
+    started, t0 = utcnow(), time.perf_counter()
+    out = adapter.sample_molecules(model, ref.count, sampler, n_steps=cell.steps, seed=ref.seed,
+                                   first_index=ref.first_index, batch_size=int(task["batch_size"]),
+                                   progress=progress)
+    seconds = time.perf_counter() - t0
+    arrays = check_arrays(out, ref.count, adapter.name)
+    idx = range(ref.first_index, ref.first_index + ref.count)
+    manifest = {
+        "format": 1,
+        "run_hash": task["run_hash"],
+        "cell": {"key": ref.cell_key, "sampler": cell.sampler, "params": canonical(cell.params),
+                 "steps": cell.steps, "label": sampler.label() if hasattr(sampler, "label") else cell.sampler,
+                 "sampler_config": sampler.config() if hasattr(sampler, "config") else None},
+        "model": task["model"],
+        "model_info": info,
+        "seed": ref.seed,
+        "first_index": ref.first_index,
+        "count": ref.count,
+        "seed_rule": "per-molecule generator seeded with stomax.noise.molecule_seed(seed, index)",
+        "molecule_seeds": [molecule_seed(ref.seed, i) for i in idx],
+        "batch_size": int(task["batch_size"]),
+        "env": environment(task.get("device", "cpu")),
+        "timing": {"started": started, "finished": utcnow(), "seconds": round(seconds, 4),
+                   "molecules_per_second": round(ref.count / seconds, 4) if seconds > 0 else None},
+    }
+    return store.write_shard(ref, arrays, manifest)
