@@ -89,6 +89,8 @@ class PerMoleculeNoise:
         rest = like.shape[-1:] if like.dim() == 3 else like.shape[2:]
         for b, (g, n) in enumerate(zip(self.generators, counts)):
             if n:
-                out[b, :n] = torch.randn((n, *rest), generator=g, dtype=like.dtype)
-        out = out.to(like.device)
-        return remove_mean(out, node_mask, n_com_dims)
+                z = torch.randn((n, *rest), generator=g, dtype=like.dtype)
+                if n_com_dims:  # project per molecule: bit-identical whatever the padding
+                    z[:, :n_com_dims] -= z[:, :n_com_dims].mean(dim=0, keepdim=True)
+                out[b, :n] = z
+        return out.to(like.device)

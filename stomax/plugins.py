@@ -45,6 +45,7 @@ def get_plugin_manager(reload: bool = False) -> pluggy.PluginManager:
             pm = pluggy.PluginManager(hookspecs.PROJECT)
             pm.add_hookspecs(hookspecs)
             _load_entrypoints(pm)
+            _load_env_plugins(pm)
             # Running from a source tree that was never pip-installed: the built-in samplers
             # must still exist (adapters come only through entry points).
             from . import samplers as builtin
@@ -53,6 +54,21 @@ def get_plugin_manager(reload: bool = False) -> pluggy.PluginManager:
                 pm.register(builtin, name="samplers")
             _PM = pm
         return _PM
+
+
+def _load_env_plugins(pm: pluggy.PluginManager) -> None:
+    """Extra plugin modules named in ``$STOMAX_PLUGINS`` (comma-separated), like pytest's
+    ``PYTEST_PLUGINS``: handy for a plugin that is not an installed package."""
+    import importlib
+    import os
+
+    for name in filter(None, (n.strip() for n in os.environ.get("STOMAX_PLUGINS", "").split(","))):
+        if pm.get_plugin(name) is not None:
+            continue
+        try:
+            pm.register(importlib.import_module(name), name=name)
+        except Exception as exc:  # noqa: BLE001 - reported by `stomax adapters`
+            load_errors[name] = f"{type(exc).__name__}: {exc}"
 
 
 def register(plugin, name: str | None = None) -> None:
