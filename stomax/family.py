@@ -28,7 +28,16 @@ Variance rules (``var``), all multiplied by a temperature factor:
 * ``posterior``: ``sigma_s^2 - gamma^2`` -- marginal-consistent (DDIM-style); with ``markov``
   this is exactly the DDPM / EDM / GeoBFN native posterior variance.
 * ``unigem``: ``2 sigma_t sigma_s`` -- UniGEM's ``--optimal_sampling`` approximation of the
-  StoMax ``sde`` variance (its code draws ``sqrt(2 sigma_t sigma_s) z``).
+  StoMax ``sde`` variance (its code draws ``sqrt(2 sigma_t sigma_s) z``; the small-step limit
+  of ``sde`` at ``gamma = 0``).  UniGEM's BFN ``sample_bfn_optimal_sampling`` uses this one.
+* ``unigem_accurate``: the "accurate version" in UniGEM's diffusion ``sample_p_zs_given_zt``
+  with ``--optimal_sampling 1``, specific to the ``polynomial_2`` schedule
+  (``alpha_t ~ 1 - t^2``): ``2 sigma_t^2 (mu_s - 2 t dt) / mu_t - 2 sigma_t sigma_t' dt`` with
+  ``sigma_t' = 2 t (1 - t^2) / sigma_t`` and ``dt = t - s``, falling back to ``2 sigma_t sigma_s``
+  where that is not positive (near t = 1).  It needs the step times ``t``, ``s`` (model time in
+  [0, 1]): rules flagged ``needs_time`` receive ``mu_t, mu_s, t, s`` as keywords.
+  ``stomax`` with ``var="unigem_accurate"`` reproduces UniGEM's own ``--optimal_sampling 1``
+  samples; ``var="sde"`` is the paper's exact discrete variance for the same mean.
 
 Every function here takes and returns tensors (or Python floats broadcast against them) and
 does nothing else: no masks, no projections, no randomness.
@@ -117,10 +126,33 @@ def var_unigem(sigma_t: Number, sigma_s: Number, gamma: Number) -> torch.Tensor:
     return 2.0 * _t(sigma_t) * _t(sigma_s) * torch.ones_like(_t(gamma))
 
 
+def var_unigem_accurate(sigma_t: Number, sigma_s: Number, gamma: Number, *, mu_t: Number,
+                        mu_s: Number, t: Number, s: Number) -> torch.Tensor:
+    """UniGEM ``--optimal_sampling 1`` "accurate version" (``polynomial_2`` schedule only).
+
+    ``2 sigma_t^2 (mu_s + alpha_t' dt) / mu_t - 2 sigma_t sigma_t' dt`` with ``alpha_t' = -2 t``,
+    ``sigma_t' = 2 t (1 - t^2) / sigma_t``, ``dt = t - s``; where that is not positive,
+    ``2 sigma_t sigma_s`` (as UniGEM does).  Ignores ``gamma`` (UniGEM pairs it with gamma = 0).
+    Evaluated in UniGEM's operation order so the values agree bit for bit.
+    """
+    sigma_t, sigma_s, mu_t, mu_s, t, s = (_t(v) for v in (sigma_t, sigma_s, mu_t, mu_s, t, s))
+    alpha_t_dot = -2 * t
+    sigma_t_dot = 2 * t * (1 - t**2) / sigma_t
+    delta_t = t - s
+    v = 2 * sigma_t**2 * (mu_s + alpha_t_dot * delta_t) / mu_t - 2 * sigma_t * sigma_t_dot * delta_t
+    fallback = 2 * sigma_t * sigma_s
+    v, fallback = torch.broadcast_tensors(v, fallback * torch.ones_like(_t(gamma)))
+    return torch.where(v > 0, v, fallback)
+
+
+var_unigem_accurate.needs_time = True  # type: ignore[attr-defined]
+
+
 VARIANCE_RULES: dict[str, Callable[..., torch.Tensor]] = {
     "sde": var_sde,
     "posterior": var_posterior,
     "unigem": var_unigem,
+    "unigem_accurate": var_unigem_accurate,
 }
 
 

@@ -91,29 +91,40 @@ class Sampler:
         g = self._gamma_rule(mu_t, sigma_t, mu_s, sigma_s)
         return family.check_gamma(g, sigma_s)
 
-    def variance(self, mu_t, sigma_t, mu_s, sigma_s, gamma) -> torch.Tensor:
-        v = family.check_variance(self._var_rule(sigma_t, sigma_s, gamma), sigma_s, sigma_t)
+    def variance(self, mu_t, sigma_t, mu_s, sigma_s, gamma, *, t=None, s=None) -> torch.Tensor:
+        """Checked step variance.  Rules flagged ``needs_time`` (``unigem_accurate``) also get
+        ``mu_t, mu_s`` and the model times ``t``, ``s`` of the step, which must then be given."""
+        if getattr(self._var_rule, "needs_time", False):
+            if t is None or s is None:
+                raise SamplerValueError(
+                    f"var={self.var!r} needs the model times t and s of the step (pass t=, s= to "
+                    "step()/coefficients(); adapters do this through StepState.t / .s)")
+            raw = self._var_rule(sigma_t, sigma_s, gamma, mu_t=mu_t, mu_s=mu_s, t=t, s=s)
+        else:
+            raw = self._var_rule(sigma_t, sigma_s, gamma)
+        v = family.check_variance(raw, sigma_s, sigma_t)
         return v * self.temperature if self.temperature != 1.0 else v
 
-    def coefficients(self, mu_t, sigma_t, mu_s, sigma_s) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(gamma, var)`` of one step, checked."""
+    def coefficients(self, mu_t, sigma_t, mu_s, sigma_s, *, t=None, s=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(gamma, var)`` of one step, checked (``t``, ``s``: only for time-aware variance rules)."""
         g = self.gamma(mu_t, sigma_t, mu_s, sigma_s)
-        return g, self.variance(mu_t, sigma_t, mu_s, sigma_s, g)
+        return g, self.variance(mu_t, sigma_t, mu_s, sigma_s, g, t=t, s=s)
 
     # ------------------------------------------------------------------------- step
-    def step(self, x_t, eps_hat, mu_t, sigma_t, mu_s, sigma_s, noise=None, *, x0_hat=None):
+    def step(self, x_t, eps_hat, mu_t, sigma_t, mu_s, sigma_s, noise=None, *, x0_hat=None, t=None, s=None):
         """``x_s = mu_s x0_hat + gamma eps_hat + sqrt(var) noise`` -- the family's formula only.
 
         ``x0_hat`` defaults to ``(x_t - sigma_t eps_hat) / mu_t``; pass it where the model
         predicts it directly (BFN, where ``mu_t = 0`` at the start).  Coefficients may be floats
-        or tensors broadcastable against ``x_t``.
+        or tensors broadcastable against ``x_t``; ``t``, ``s`` (the model times of the step) are
+        needed only by time-aware variance rules such as ``unigem_accurate``.
         """
         if self.check_finite and not bool(torch.isfinite(eps_hat).all()):
             bad = eps_hat[~torch.isfinite(eps_hat)].flatten()[0].item()
             raise NonFiniteError(
                 f"eps_hat contains a non-finite value ({bad}); the network output is broken "
                 f"(sampler {self.name!r}) -- refusing to produce a NaN sample")
-        gamma, var = self.coefficients(mu_t, sigma_t, mu_s, sigma_s)
+        gamma, var = self.coefficients(mu_t, sigma_t, mu_s, sigma_s, t=t, s=s)
         if x0_hat is None:
             x0_hat = family.x0_from_eps(x_t, eps_hat, mu_t, sigma_t)
         return family.family_step(x0_hat, eps_hat, mu_s, gamma, var, noise)
@@ -206,7 +217,7 @@ def make_interp(*, p_prime=None, p_double_prime=None, var: str = "sde", temperat
 
 
 _COMMON = {
-    "var": "variance rule: sde (default), posterior, unigem",
+    "var": "variance rule: sde (default), posterior, unigem, unigem_accurate",
     "temperature": "factor on the variance (1.0)",
     "rng": "global (upstream torch RNG order, default) or per_molecule",
     "seed": "run seed for rng=per_molecule (0)",
@@ -240,4 +251,4 @@ def step(state, eps_hat, coeffs, noise, sampler):
     if not isinstance(sampler, Sampler):
         return None
     return sampler.step(state.x_t, eps_hat, coeffs.mu_t, coeffs.sigma_t, coeffs.mu_s,
-                        coeffs.sigma_s, noise, x0_hat=state.x0_hat)
+                        coeffs.sigma_s, noise, x0_hat=state.x0_hat, t=state.t, s=state.s)
