@@ -11,6 +11,7 @@ from typing import Any, Callable, Sequence
 import torch
 
 from .errors import NonFiniteError
+from .family import all_finite
 from .noise import as_mask, remove_mean
 from .plugins import get_plugin_manager
 from .samplers import Coefficients, Sampler
@@ -40,7 +41,7 @@ def reverse_step(state: StepState, eps_hat: torch.Tensor, coeffs: Coefficients,
         x_s = x_s * m
     if state.n_com_dims:
         x_s = remove_mean(x_s, state.node_mask, state.n_com_dims)
-    if not bool(torch.isfinite(x_s).all()):
+    if not all_finite(x_s):
         raise NonFiniteError(f"sampler {sampler.label()} produced a non-finite x_s at t={state.t!r}")
     return x_s
 

@@ -170,16 +170,18 @@ def check_unit_interval(name: str, value: float) -> None:
 def check_gamma(gamma: torch.Tensor, sigma_s: Number) -> torch.Tensor:
     """Enforce ``0 <= gamma <= sigma_s``: clamp round-off, reject real violations."""
     sigma_s = _t(sigma_s, gamma)
-    tol = ROUNDOFF * torch.clamp(sigma_s.abs(), min=1e-12)
-    if torch.isnan(gamma).any():
-        raise SamplerValueError("gamma is NaN: the schedule values mu/sigma are not finite or mu_s = 0")
-    if bool((gamma < -tol).any()) or bool((gamma > sigma_s + tol).any()):
-        bad = gamma.flatten()[0].item() if gamma.numel() else float("nan")
+    tol = ROUNDOFF * sigma_s.abs() + 1e-12
+    bad = (gamma < -tol) | (gamma > sigma_s + tol) | torch.isnan(gamma)
+    if bool(bad.any()):
+        g, s = torch.broadcast_tensors(gamma, sigma_s)
+        i = int(torch.nonzero(bad.expand_as(g).flatten())[0])
+        g, s = g.flatten()[i].item(), s.flatten()[i].item()
+        if g != g:
+            raise SamplerValueError("gamma is NaN: the schedule values mu / sigma are not finite, or mu_s = 0")
         raise SamplerValueError(
-            f"gamma must satisfy 0 <= gamma <= sigma_s, got gamma={bad:.6g}, "
-            f"sigma_s={sigma_s.flatten()[0].item():.6g}: the signal-to-noise ratio mu/sigma "
-            "must increase from t to s (is the time grid reversed?)")
-    return torch.minimum(torch.clamp(gamma, min=0.0), sigma_s.expand_as(gamma) if sigma_s.dim() else sigma_s)
+            f"gamma must satisfy 0 <= gamma <= sigma_s, got gamma={g:.6g} with sigma_s={s:.6g}: "
+            "the signal-to-noise ratio mu/sigma must increase from t to s (is the time grid reversed?)")
+    return torch.where(gamma > sigma_s, sigma_s, gamma.clamp(min=0.0))
 
 
 def check_variance(var: torch.Tensor, sigma_s: Number, sigma_t: Number) -> torch.Tensor:
@@ -195,6 +197,11 @@ def check_variance(var: torch.Tensor, sigma_s: Number, sigma_t: Number) -> torch
 
 
 # ------------------------------------------------------------------------------- the step
+
+def all_finite(x: torch.Tensor) -> bool:
+    """One cheap pass: a NaN or an infinity anywhere makes the sum non-finite."""
+    return bool(torch.isfinite(x.sum())) if x.is_floating_point() else True
+
 
 def x0_from_eps(x_t: torch.Tensor, eps_hat: torch.Tensor, mu_t: Number, sigma_t: Number) -> torch.Tensor:
     """``x0_hat = (x_t - sigma_t eps_hat) / mu_t``."""

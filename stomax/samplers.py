@@ -119,11 +119,12 @@ class Sampler:
         or tensors broadcastable against ``x_t``; ``t``, ``s`` (the model times of the step) are
         needed only by time-aware variance rules such as ``unigem_accurate``.
         """
-        if self.check_finite and not bool(torch.isfinite(eps_hat).all()):
-            bad = eps_hat[~torch.isfinite(eps_hat)].flatten()[0].item()
-            raise NonFiniteError(
-                f"eps_hat contains a non-finite value ({bad}); the network output is broken "
-                f"(sampler {self.name!r}) -- refusing to produce a NaN sample")
+        if self.check_finite and not family.all_finite(eps_hat):
+            bad = eps_hat[~torch.isfinite(eps_hat)]
+            if bad.numel():  # (a finite sum can overflow: then nothing is wrong)
+                raise NonFiniteError(
+                    f"eps_hat contains a non-finite value ({bad[0].item()}); the network output is "
+                    f"broken (sampler {self.name!r}) -- refusing to produce a NaN sample")
         gamma, var = self.coefficients(mu_t, sigma_t, mu_s, sigma_s, t=t, s=s)
         if x0_hat is None:
             x0_hat = family.x0_from_eps(x_t, eps_hat, mu_t, sigma_t)
