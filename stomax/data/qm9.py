@@ -224,6 +224,34 @@ def load_split(split: str, *, properties: bool = False) -> dict[str, np.ndarray]
     return out
 
 
+def _train_smiles_path() -> pathlib.Path:
+    return cache_dir() / f"qm9_train_smiles_{_source_key()}_{_smiles_pipeline_key()}.json"
+
+
+def _save_train_smiles(report) -> list[str]:
+    smiles = [m.full_smiles for m in report.molecules if m.full_smiles is not None]
+    path = _train_smiles_path()
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(smiles, f)
+    os.replace(tmp, path)
+    return smiles
+
+
+def evaluate_split(split: str, *, protocol: str = "edm", n_jobs: int | None = None, reference_smiles=None):
+    """Score one QM9 split with the shared evaluator (the paper's Data row).
+    Evaluating ``train`` also refreshes the :func:`train_smiles` cache."""
+    from stomax.evaluate import evaluate
+
+    split = _check_split(split)
+    d = load_split(split)
+    rep = evaluate(d["positions"], d["atom_types"], d["node_mask"], dataset="qm9", protocol=protocol,
+                   n_jobs=n_jobs, reference_smiles=reference_smiles)
+    if split == "train" and protocol == "edm":
+        _save_train_smiles(rep)
+    return rep
+
+
 def train_smiles(refresh: bool = False, n_jobs: int | None = None) -> list[str]:
     """Canonical SMILES of every training molecule that RDKit sanitises, in
     split order, computed by our evaluator's pipeline (EDM's bonds -> RDKit).
@@ -231,23 +259,15 @@ def train_smiles(refresh: bool = False, n_jobs: int | None = None) -> list[str]:
     As in EDM's ``qm9_smiles.pickle`` (the novelty reference of EDM's
     ``BasicMolecularMetrics``), these are SMILES of the whole molecule, not of
     its largest fragment, so novelty computed against this list equals EDM's.
-    Cached under :func:`cache_dir`."""
-    path = cache_dir() / f"qm9_train_smiles_{_source_key()}_{_smiles_pipeline_key()}.json"
+    Cached under :func:`cache_dir` (first call ~20 s)."""
+    path = _train_smiles_path()
     if path.exists() and not refresh:
         try:
             return json.loads(path.read_text())
         except Exception:
             pass
-    from stomax.evaluate import evaluate
-
-    d = load_split("train")
-    rep = evaluate(d["positions"], d["atom_types"], d["node_mask"], dataset="qm9", n_jobs=n_jobs)
-    smiles = [m.full_smiles for m in rep.molecules if m.full_smiles is not None]
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(smiles, f)
-    os.replace(tmp, path)
-    return smiles
+    rep = evaluate_split("train", n_jobs=n_jobs)
+    return _save_train_smiles(rep)
 
 
 def _smiles_pipeline_key() -> str:

@@ -1,0 +1,40 @@
+"""The paper's Data row: our evaluator on QM9's own molecules reproduces what
+EDM's released evaluation code gives on the same split (to 0.01 %)."""
+from __future__ import annotations
+
+import importlib.util
+import pathlib
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("data_row", ROOT / "benchmarks" / "data_row.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("split", ["test", "train"])
+def test_data_row_matches_edm_code(split):
+    bench = _bench()
+    row = bench.data_row((split,))[split]
+    expected = bench.EDM_CODE[split]
+    for key, value in expected.items():
+        assert abs(bench.r2(row[key]) - value) <= 0.01 + 1e-9, (key, row[key], value)
+
+
+def test_data_row_exact_counts_test_split():
+    """Exact counts on the test split (13,083 molecules), so any change in the
+    evaluator that moves a single molecule is caught quickly."""
+    from stomax.data.qm9 import evaluate_split
+
+    m = evaluate_split("test").metrics
+    assert (m["n_molecules"], m["n_atoms"]) == (13_083, 235_883)
+    assert m["n_stable_atoms"] == 234_336
+    assert m["n_stable_molecules"] == 12_457
+    assert m["n_valid"] == 12_787
+    assert m["n_unique"] == 12_787
