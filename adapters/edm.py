@@ -190,7 +190,8 @@ class EDMAdapter(Adapter):
                 raise SamplerValueError("rng='per_molecule' cannot be combined with fix_noise=True "
                                         "(one noise draw broadcast over the batch); use rng='global'")
             width = N_DIMS if coords_only else N_DIMS + in_nf
-            like = torch.empty((n_samples, n_nodes, width), device=node_mask.device)
+            dtype = node_mask.dtype if node_mask.is_floating_point() else torch.get_default_dtype()
+            like = torch.empty((n_samples, n_nodes, width), dtype=dtype, device=node_mask.device)
             z = source(like, node_mask, N_DIMS)
             m = as_mask(node_mask, z)
             return z * m if m is not None else z
@@ -235,7 +236,7 @@ class EDMAdapter(Adapter):
 
     def patch_points(self, target) -> list[PatchPoint]:
         cls = target if isinstance(target, type) else type(target)
-        for attr in ("sample_p_zs_given_zt", "sample", "gamma", "phi"):
+        for attr in ("sample_p_zs_given_zt", "sample", "phi", "sample_combined_position_feature_noise"):
             if not hasattr(cls, attr) and not hasattr(target, attr):
                 raise PatchError(f"{cls.__name__} has no {attr!r}: the upstream {self.name} code changed "
                                  "and this adapter cannot patch it")

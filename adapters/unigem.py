@@ -71,7 +71,8 @@ class UniGEMAdapter(EDMAdapter):
 
     # --------------------------------------------------------------- model access
     def coords_only(self, model) -> bool:
-        return bool(getattr(model.dynamics, "mode", None) == "PAT" or getattr(model, "atom_type_pred", False))
+        return bool(getattr(getattr(model, "dynamics", None), "mode", None) == "PAT"
+                    or getattr(model, "atom_type_pred", False))
 
     def network_eps(self, model, x_t, t, node_mask, edge_mask, context) -> torch.Tensor:
         out = model.phi(x_t, t, node_mask, edge_mask, context)
