@@ -54,7 +54,7 @@ def jitter_scale(config: dict, n_steps) -> float:
 
 
 class FakeAdapter(Adapter):
-    name = "fake"
+    name = "benchfake"
     summary = "bench test double: jittered small molecules, deterministic per molecule"
 
     def load_model(self, model_path=None, checkout=None, device="cpu"):
@@ -62,7 +62,7 @@ class FakeAdapter(Adapter):
 
     def describe_model(self, model):
         return {"dataset": "qm9", "checkpoint_sha256": "fake-checkpoint-v1", "upstream_commit": None,
-                "model": "fake"}
+                "model": "benchfake"}
 
     def sample_molecules(self, model, n_samples, sampler, *, n_steps=None, seed=0, first_index=0,
                          batch_size=100, progress=None):

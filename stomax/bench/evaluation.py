@@ -13,7 +13,7 @@ from typing import Sequence
 import numpy as np
 
 from .grid import config_hash
-from .store import BenchStoreError, ShardRef, Store, write_json_atomic
+from .store import BenchStoreError, ShardRef, Store, sha256_file, write_json_atomic
 
 METRIC_KEYS = ("atom_stability", "mol_stability", "validity", "uniqueness", "valid_and_unique",
                "novelty", "n_molecules", "n_atoms", "dataset", "protocol", "stomax_version")
@@ -69,6 +69,12 @@ def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, proto
         return {"metrics": None, "per_seed": {}, "std": {}, "n": 0, "n_expected": n_expected,
                 "complete": False, "sampling_seconds": 0.0, "env": None, "model_info": None}
     manifests = [store.manifest(r) for r in done]
+    for r, m in zip(done, manifests):  # also guards the cached scores below
+        npz, _ = store.paths(r)
+        if sha256_file(npz) != m.get("samples_sha256"):
+            raise BenchStoreError(f"{npz} does not match the sha256 its manifest records: the file "
+                                  "was changed after it was written; delete it and its .json to "
+                                  "resample it")
     cache_key = config_hash({"shas": [m["samples_sha256"] for m in manifests], "dataset": dataset,
                              "protocol": protocol, "reference": reference_id,
                              "version": _version()})
@@ -82,7 +88,7 @@ def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, proto
             pass
     by_seed: dict[int, list[dict]] = {}
     for r in done:
-        arrays, _ = store.load_shard(r)
+        arrays, _ = store.load_shard(r, verify=False)
         by_seed.setdefault(r.seed, []).append((r.first_index, arrays))
     seeds = sorted(by_seed)
     merged_parts = []

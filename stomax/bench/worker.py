@@ -31,7 +31,7 @@ def environment(device: str = "cpu") -> dict:
     env = {"stomax": stomax.__version__, "python": platform.python_version(),
            "torch": torch.__version__, "numpy": np.__version__, "platform": platform.platform(),
            "machine": platform.machine(), "cpu": _cpu_name(), "cpu_count": os.cpu_count(),
-           "torch_threads": torch.get_num_threads(), "device": device, "host": platform.node()}
+           "torch_threads": torch.get_num_threads(), "device": device, "host": platform.node(), "pid": os.getpid()}
     if str(device).startswith("cuda") and torch.cuda.is_available():
         idx = torch.device(device).index or 0
         env["gpu"] = torch.cuda.get_device_name(idx)
