@@ -112,7 +112,8 @@ def _read_sdf(path, decoder):
     if not blocks[-1].strip():
         blocks = blocks[:-1]
     for idx, blk in enumerate(blocks):
-        blk = blk.lstrip("\r\n")
+        if idx > 0:  # drop the line break that ended the previous "$$$$" line
+            blk = blk[2:] if blk.startswith("\r\n") else blk[1:] if blk.startswith("\n") else blk
         m = None
         try:
             m = Chem.MolFromMolBlock(blk, sanitize=False, removeHs=False, strictParsing=True)
