@@ -15,11 +15,15 @@ import time
 import click
 
 # EDM's released code on the exact split (percent).  Train/test from the
-# project's split note; valid measured here with EDM's
-# analyze_stability_for_molecules on the same arrays.
+# project's split note (test also re-measured here); valid measured here with
+# EDM's analyze_stability_for_molecules on the same arrays.
 EDM_CODE = {
     "train": {"atom_stability": 99.36, "mol_stability": 95.29, "validity": 97.67, "uniqueness": 99.96,
               "valid_and_unique": 97.63},
+    # measured here: EDM's analyze_stability_for_molecules on the valid split
+    # (atm 0.993530, mol 0.952220, validity 0.976899, uniqueness 0.999942)
+    "valid": {"atom_stability": 99.35, "mol_stability": 95.22, "validity": 97.69, "uniqueness": 99.99,
+              "valid_and_unique": 97.68},
     "test": {"atom_stability": 99.34, "mol_stability": 95.22, "validity": 97.74, "uniqueness": 100.0,
              "valid_and_unique": 97.74},
 }

@@ -18,7 +18,7 @@ def _bench():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("split", ["test", "train"])
+@pytest.mark.parametrize("split", ["test", "valid", "train"])
 def test_data_row_matches_edm_code(split):
     bench = _bench()
     row = bench.data_row((split,))[split]

@@ -69,15 +69,31 @@ def graph_distances(P: np.ndarray) -> np.ndarray:
     x = torch.from_numpy(np.ascontiguousarray(P))
     with torch.no_grad():
         d = torch.cdist(x, x, p=2)
-        d = 100 * d
-    return d.numpy()
+    # EDM multiplies the float tensor by 100: the same IEEE operation.
+    return d.numpy() * P.dtype.type(100)
+
+
+class single_torch_thread:
+    """Run torch single-threaded inside (many small cdist calls are 10x
+    cheaper without the intra-op thread pool)."""
+
+    def __enter__(self):
+        self.n = torch.get_num_threads()
+        if self.n != 1:
+            torch.set_num_threads(1)
+        return self
+
+    def __exit__(self, *exc):
+        if self.n != 1:
+            torch.set_num_threads(self.n)
+        return False
 
 
 def perceive_group(P, T, model: BondModel, single_bonds_for_graph: bool, full_graph_orders: bool = False):
     """Molecules of equal size n.
 
-    Returns (n_bonds_valence (B,n) int, graph_orders (B,n,n) int8 lower-triangle
-    used for the RDKit graph).
+    Returns (valence (B,n) int, graph_orders (B,n,n) int8, lower triangle,
+    used for the RDKit graph, graph distances (B,n,n) in pm).
     """
     pt = model.pair_index(T)
     d_stab = stability_distances(P)
@@ -89,7 +105,7 @@ def perceive_group(P, T, model: BondModel, single_bonds_for_graph: bool, full_gr
         o_graph = np.minimum(o_graph, 1)
     n = P.shape[1]
     o_graph = o_graph * np.tril(np.ones((n, n), dtype=np.int8), -1)[None]
-    return valence, o_graph
+    return valence, o_graph, d_graph
 
 
 def atom_stable(valence: np.ndarray, T: np.ndarray, model: BondModel) -> np.ndarray:

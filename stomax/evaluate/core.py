@@ -11,7 +11,7 @@ import numpy as np
 
 from . import tables
 from . import _rdkit
-from .bonds import BondModel, perceive_group, atom_stable, PAIR_BUDGET
+from .bonds import BondModel, perceive_group, atom_stable, PAIR_BUDGET, single_torch_thread
 
 PROTOCOLS = ("edm", "revisited")
 DATASETS = ("qm9", "geom")
@@ -278,6 +278,32 @@ def _aromatic_band(decoder, dtype):
     return lo.astype(dtype), hi.astype(dtype)
 
 
+def _perceive_all(Pc, Tk, nat, model, single_graph, protocol, n_stable, bond_parts, arom_lo, arom_hi):
+    """Bond perception for all molecules, grouped by atom count (EDM's torch
+    distance path depends on the atom count, so a group holds one size)."""
+    for n in np.unique(nat):
+        n = int(n)
+        if n == 0:
+            continue
+        rows = np.nonzero(nat == n)[0]
+        step = max(1, PAIR_BUDGET // (n * n))
+        for s in range(0, len(rows), step):
+            r = rows[s:s + step]
+            Pg = np.ascontiguousarray(Pc[r, :n])
+            Tg = Tk[r, :n]
+            valence, og, dg = perceive_group(Pg, Tg, model, single_graph)
+            n_stable[r] = atom_stable(valence, Tg, model).sum(axis=1)
+            b, i, j = np.nonzero(og)
+            o = og[b, i, j]
+            if protocol == "revisited":
+                d = dg[b, i, j]
+                ti, tj = Tg[b, i], Tg[b, j]
+                ar = (d >= arom_lo[ti, tj]) & (d <= arom_hi[ti, tj])
+            else:
+                ar = np.zeros(len(b), dtype=bool)
+            bond_parts.append(np.stack([r[b], i, j, o, ar], axis=1).astype(np.int64))
+
+
 def evaluate(positions, atom_types, node_mask=None, *, dataset: str = "qm9", protocol: str = "edm",
              reference_smiles=None, n_jobs: int | None = None, formal_charges=None) -> Report:
     """Score molecules with EDM's definitions (or the opt-in "revisited" protocol).
@@ -322,28 +348,10 @@ def evaluate(positions, atom_types, node_mask=None, *, dataset: str = "qm9", pro
 
     n_stable = np.zeros(M, dtype=np.int64)
     bond_parts = []  # (mol, i, j, order, aromatic)
-    for n in np.unique(nat):
-        n = int(n)
-        if n == 0:
-            continue
-        rows = np.nonzero(nat == n)[0]
-        step = max(1, PAIR_BUDGET // (n * n))
-        for s in range(0, len(rows), step):
-            r = rows[s:s + step]
-            Pg = np.ascontiguousarray(Pc[r, :n])
-            Tg = Tk[r, :n]
-            valence, og = perceive_group(Pg, Tg, model, single_graph)
-            n_stable[r] = atom_stable(valence, Tg, model).sum(axis=1)
-            b, i, j = np.nonzero(og)
-            o = og[b, i, j]
-            if protocol == "revisited":
-                from .bonds import graph_distances
-                d = graph_distances(Pg)[b, i, j]
-                ti, tj = Tg[b, i], Tg[b, j]
-                ar = (d >= arom_lo[ti, tj]) & (d <= arom_hi[ti, tj])
-            else:
-                ar = np.zeros(len(b), dtype=bool)
-            bond_parts.append(np.stack([r[b], i, j, o, ar], axis=1).astype(np.int64))
+    with single_torch_thread():
+        _perceive_all(Pc, Tk, nat, model, single_graph, protocol, n_stable, bond_parts,
+                      arom_lo if protocol == "revisited" else None, arom_hi if protocol == "revisited" else None)
+
 
     # RDKit jobs: every molecule with atoms, finite coordinates, known elements.
     todo = np.nonzero((nat > 0) & ~nonfinite & ~unknown)[0]
