@@ -2,19 +2,13 @@
 EDM's released evaluation code gives on the same split (to 0.01 %)."""
 from __future__ import annotations
 
-import importlib.util
-import pathlib
-
 import pytest
-
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("data_row", ROOT / "benchmarks" / "data_row.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from stomax.data import row
+
+    return row
 
 
 @pytest.mark.slow
@@ -38,3 +32,12 @@ def test_data_row_exact_counts_test_split():
     assert m["n_stable_molecules"] == 12_457
     assert m["n_valid"] == 12_787
     assert m["n_unique"] == 12_787
+
+
+def test_row_command_prints_table():
+    from click.testing import CliRunner
+    from stomax.data.cli import data_group
+
+    r = CliRunner().invoke(data_group, ["row", "--split", "test"])
+    assert r.exit_code == 0, r.output
+    assert "EDM code test" in r.output and "match to 0.01: yes" in r.output

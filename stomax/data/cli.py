@@ -37,3 +37,17 @@ def qm9_command(out_dir, edm_layout, splits, no_smiles, force):
                    "qm9/temp/qm9_smiles.pickle from the checkout root).  GeoBFN: set dataset.datadir to "
                    f"{out_dir}/qm9.")
     click.echo(f"done in {time.time() - t0:.1f} s")
+
+
+@data_group.command("row")
+@click.option("--split", "splits", multiple=True, type=click.Choice(["train", "valid", "test"]))
+@click.option("--json", "as_json", is_flag=True)
+@click.option("--n-jobs", type=int, default=None)
+def row_command(splits, as_json, n_jobs):
+    """Print the paper's Data row: our evaluator on QM9's own molecules vs EDM's code."""
+    import json
+
+    from stomax.data.row import data_row, format_row
+
+    rows = data_row(splits or ("train", "valid", "test"), n_jobs=n_jobs)
+    click.echo(json.dumps(rows, indent=2) if as_json else format_row(rows))
