@@ -77,8 +77,15 @@ def _csv_files() -> list[pathlib.Path]:
 
 
 def cache_dir() -> pathlib.Path:
+    """``$STOMAX_CACHE``, else ``~/.cache/stomax`` (a temp folder if that is not writable)."""
     d = pathlib.Path(os.environ.get("STOMAX_CACHE") or pathlib.Path.home() / ".cache" / "stomax")
-    d.mkdir(parents=True, exist_ok=True)
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        if not os.access(d, os.W_OK):
+            raise PermissionError(d)
+    except OSError:
+        d = pathlib.Path(tempfile.gettempdir()) / "stomax-cache"
+        d.mkdir(parents=True, exist_ok=True)
     return d
 
 

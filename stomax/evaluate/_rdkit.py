@@ -135,14 +135,27 @@ def score_range(lo, hi, data=None):
 
 def score_packed(data, n_jobs: int, min_parallel: int = 1500):
     """Score all packed molecules, in parallel processes when worthwhile."""
-    global _SHARED
     n = len(data[2]) - 1
     if n == 0:
         return []
-    if n_jobs <= 1 or n < min_parallel:
-        return score_range(0, n, data)
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
+
+    if n_jobs <= 1 or n < min_parallel or mp.current_process().daemon:
+        # daemonic processes (e.g. inside another pool's worker) cannot fork workers
+        return score_range(0, n, data)
+    try:
+        return _score_parallel(data, n, n_jobs, mp, ProcessPoolExecutor)
+    except Exception as e:  # broken pool, fork refused, ...: score serially
+        import warnings
+
+        warnings.warn(f"stomax.evaluate: parallel RDKit scoring failed ({type(e).__name__}: {e}); "
+                      "scoring in this process", RuntimeWarning)
+        return score_range(0, n, data)
+
+
+def _score_parallel(data, n, n_jobs, mp, ProcessPoolExecutor):
+    global _SHARED
 
     n_chunks = max(n_jobs * 4, 1)
     edges = np.linspace(0, n, n_chunks + 1).astype(int)
