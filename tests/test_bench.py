@@ -41,7 +41,7 @@ def _unregister_bench_plugins():
 
 def bench(*args, ok=True):
     res = CliRunner().invoke(bench_command, ["--plugin", FAKE, "--model", "benchfake", "--no-progress",
-                                             *map(str, args)])
+                                             "--no-data-row", *map(str, args)])
     if ok:
         assert res.exit_code == 0, res.output + repr(res.exception)
     return res
@@ -212,11 +212,29 @@ def test_interpolation_sweep_draws_figure_and_report_rerenders(tmp_path):
     first = numbers(out)
     png.unlink()
     (out / "results.md").unlink()
-    res = CliRunner().invoke(bench_command, ["report", "--out", str(out), "--plugin", FAKE, "--no-progress"])
+    res = CliRunner().invoke(bench_command, ["report", "--out", str(out), "--plugin", FAKE, "--no-progress",
+                                             "--no-data-row"])
     assert res.exit_code == 0, res.output
     assert png.exists() and (out / "results.md").exists() and numbers(out) == first
-    res = CliRunner().invoke(bench_command, ["--report-only", "--out", str(out), "--no-progress"])
+    res = CliRunner().invoke(bench_command, ["--report-only", "--out", str(out), "--no-progress",
+                                             "--no-data-row"])
     assert res.exit_code == 0, res.output
+
+
+def test_data_row_scores_training_molecules_the_same_way(tmp_path, monkeypatch):
+    import stomax.data.qm9 as qm9
+    import test_bench_fakes as fakes
+    import stomax
+
+    mols = fakes.ADAPTER.sample_molecules(None, 30, stomax.sampler("stomax", temperature=0.0), seed=9)
+    monkeypatch.setattr(qm9, "load_split", lambda split: {**mols, "split": split})
+    out = tmp_path / "run"
+    res = CliRunner().invoke(bench_command, ["--plugin", FAKE, "--model", "benchfake", "--no-progress",
+                                             "--samplers", "stomax", "--n-samples", 10, "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "| Data |" in res.output and "train split, 10 random molecules" in res.output
+    data = results(out)["data_row"]
+    assert data["n_molecules"] == 10 and data["mol_stability"] > 0.5
 
 
 def test_report_on_unfinished_run_marks_partial_rows(tmp_path):
@@ -225,7 +243,7 @@ def test_report_on_unfinished_run_marks_partial_rows(tmp_path):
     victims = sorted(out.glob("shards/*/s0_00000015_5.json"))
     assert len(victims) == 2
     victims[0].unlink()  # as if killed before this manifest was written
-    res = CliRunner().invoke(bench_command, ["report", "--out", str(out), "--no-progress"])
+    res = CliRunner().invoke(bench_command, ["report", "--out", str(out), "--no-progress", "--no-data-row"])
     assert res.exit_code == 0, res.output
     rows = {r["cell_key"]: r for r in results(out)["rows"]}
     partial = rows[victims[0].parent.name]
@@ -240,7 +258,7 @@ def test_tampered_shard_is_detected(tmp_path):
     z = dict(np.load(npz))
     z["positions"] = z["positions"] + 1.0
     np.savez(npz, **z)
-    res = CliRunner().invoke(bench_command, ["report", "--out", str(out), "--no-progress"])
+    res = CliRunner().invoke(bench_command, ["report", "--out", str(out), "--no-progress", "--no-data-row"])
     assert res.exit_code != 0 and "sha256" in res.output
 
 
@@ -258,7 +276,7 @@ def test_unknown_model_and_missing_model_path_are_clear(tmp_path):
 def test_sigkill_mid_run_then_resume_equals_clean_run(tmp_path):
     out = tmp_path / "killed"
     args = ["--plugin", FAKE, "--model", "benchfake", "--samplers", "default,stomax", "--n-samples", 40,
-            "--shard-size", 5, "--seeds", "0,1", "--steps", 20, "--no-progress"]
+            "--shard-size", 5, "--seeds", "0,1", "--steps", 20, "--no-progress", "--no-data-row"]
     cmd = [sys.executable, "-m", "stomax.bench", *map(str, args), "--out", str(out)]
     env = {**os.environ, "STOMAX_FAKE_DELAY": "0.03", "PYTHONPATH": str(REPO)}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, cwd=tmp_path)
@@ -294,7 +312,7 @@ def test_sigkill_mid_run_then_resume_equals_clean_run(tmp_path):
     assert not list(out.rglob("*.tmp*"))
 
     clean = tmp_path / "clean"
-    bench(*args[4:-1], "--out", clean)
+    bench(*args[4:-2], "--out", clean)
     assert numbers(out) == numbers(clean)
     assert_same_samples(cell_samples(out), cell_samples(clean))
     a, b = results(out), results(clean)
@@ -337,3 +355,35 @@ def test_ray_executor_matches_local(tmp_path):
     assert numbers(tmp_path / "local") == numbers(tmp_path / "ray")
     pids = {json.loads(p.read_text())["env"]["pid"] for p in (tmp_path / "ray").glob("shards/*/s*.json")}
     assert os.getpid() not in pids  # sampled in Ray worker processes
+
+
+# ------------------------------------------------------------------- embedded model
+
+def test_embedded_model_tiny_bench_is_deterministic_across_batch_and_shard_sizes(tmp_path):
+    from stomax.plugins import adapters
+
+    if "embedded" not in adapters():
+        pytest.skip("the embedded adapter is not installed (pip install -e .)")
+    try:
+        from stomax.embedded.loader import weights_path
+
+        with __import__("importlib").resources.as_file(weights_path()) as p:
+            if not Path(p).exists():
+                pytest.skip("no packaged embedded weights")
+    except Exception as exc:  # noqa: BLE001
+        pytest.skip(f"embedded weights unavailable: {exc}")
+
+    def run(out, *extra):
+        res = CliRunner().invoke(bench_command, ["--model", "embedded", "--samplers", "stomax",
+                                                 "--n-samples", 4, "--steps", 2, "--no-progress",
+                                                 "--no-data-row", "--out", str(out), *map(str, extra)])
+        assert res.exit_code == 0, res.output + repr(res.exception)
+        return res
+
+    res = run(tmp_path / "a", "--batch-size", 1, "--shard-size", 3)
+    assert "model embedded (checkpoint" in res.output and "| stomax |" in res.output
+    run(tmp_path / "b", "--batch-size", 4, "--shard-size", 4)
+    assert_same_samples(cell_samples(tmp_path / "a"), cell_samples(tmp_path / "b"))
+    assert [r[:2] + r[3:] for r in numbers(tmp_path / "a")] == [r[:2] + r[3:] for r in numbers(tmp_path / "b")]
+    man = json.loads(next((tmp_path / "a").glob("shards/*/s0_00000000_3.json")).read_text())
+    assert man["model_info"]["checkpoint_sha256"] and man["model_info"]["dataset"] == "qm9"

@@ -66,6 +66,8 @@ def _fail(exc: Exception):
               help="Evaluation protocol.")
 @click.option("--novelty/--no-novelty", default=False, show_default=True,
               help="Also report novelty against the QM9 training SMILES.")
+@click.option("--data-row/--no-data-row", default=True, show_default=True,
+              help="Add the paper's 'Data' row: training molecules scored the same way (QM9).")
 @click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
               help="local: this process; ray: one Ray task per shard (pip install 'stomax[ray]').")
 @click.option("--device", default="auto", show_default=True, help="cpu, cuda, cuda:1 or auto.")
@@ -79,7 +81,7 @@ def _fail(exc: Exception):
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bars.")
 @click.pass_context
 def bench_command(ctx, model, checkout, samplers, params, steps, n_samples, seeds, batch_size,
-                  shard_size, out, dataset, protocol, novelty, executor, device, ray_address,
+                  shard_size, out, dataset, protocol, novelty, data_row, executor, device, ray_address,
                   ray_num_cpus, plugins, report_only, progress):
     """Benchmark samplers on a trained model: the paper's table (and Fig. 1 for
     interpolation sweeps), from resumable shards.
@@ -94,14 +96,15 @@ def bench_command(ctx, model, checkout, samplers, params, steps, n_samples, seed
         if report_only:
             if out is None:
                 raise click.UsageError("--report-only needs --out DIR")
-            render_report(out, protocol=protocol, novelty=novelty, plugins=plugins,
+            render_report(out, protocol=protocol, novelty=novelty, data_row=data_row, plugins=plugins,
                           progress=progress, echo=click.echo)
             return
         run_bench(model=model, checkout=checkout, samplers=samplers, params=params, steps=steps,
                   n_samples=n_samples, seeds=seeds, batch_size=batch_size, shard_size=shard_size,
                   out=out, dataset=dataset, protocol=protocol, executor=executor,
                   device=_device(device), plugins=plugins, ray_address=ray_address,
-                  ray_num_cpus=ray_num_cpus, novelty=novelty, progress=progress, echo=click.echo)
+                  ray_num_cpus=ray_num_cpus, novelty=novelty, data_row=data_row, progress=progress,
+                  echo=click.echo)
     except StomaxError as exc:
         _fail(exc)
 
@@ -111,14 +114,15 @@ def bench_command(ctx, model, checkout, samplers, params, steps, n_samples, seed
               help="A bench output directory.")
 @click.option("--protocol", type=click.Choice(["edm", "revisited"]), default="edm", show_default=True)
 @click.option("--novelty/--no-novelty", default=False, show_default=True)
+@click.option("--data-row/--no-data-row", default=True, show_default=True)
 @click.option("--plugin", "plugins", multiple=True, metavar="MODULE|FILE.py")
 @click.option("--progress/--no-progress", default=True, show_default=True)
-def report_command(out, protocol, novelty, plugins, progress):
+def report_command(out, protocol, novelty, data_row, plugins, progress):
     """Re-render results.{md,csv,json} and the figure from the shards in --out (no sampling;
     an unfinished run is reported with its incomplete rows marked)."""
     try:
-        render_report(out, protocol=protocol, novelty=novelty, plugins=plugins, progress=progress,
-                      echo=click.echo)
+        render_report(out, protocol=protocol, novelty=novelty, data_row=data_row, plugins=plugins,
+                      progress=progress, echo=click.echo)
     except StomaxError as exc:
         _fail(exc)
 

@@ -114,3 +114,33 @@ def _version() -> str:
     import stomax
 
     return stomax.__version__
+
+
+def data_row(store: Store, dataset: str, n: int, *, protocol: str, seed: int = 0) -> dict | None:
+    """The paper's "Data" row: the same metrics on ``n`` random training molecules (QM9 only;
+    None when the dataset is not available here).  Cached in ``OUT/data_row.json``."""
+    if dataset != "qm9":
+        return None
+    cache = store.root / "data_row.json"
+    key = config_hash({"dataset": dataset, "n": n, "protocol": protocol, "seed": seed, "version": _version()})
+    if cache.exists():
+        try:
+            cached = json.loads(cache.read_text())
+            if cached.get("cache_key") == key:
+                return cached["row"]
+        except (ValueError, KeyError):
+            pass
+    try:
+        from ..data.qm9 import load_split
+
+        d = load_split("train")
+    except Exception:  # noqa: BLE001 - the data row is optional
+        return None
+    total = len(d["positions"])
+    idx = np.sort(np.random.default_rng(seed).choice(total, size=min(n, total), replace=False))
+    arrays = {k: d[k][idx] for k in ("positions", "atom_types", "node_mask")}
+    metrics = score(arrays, dataset=dataset, protocol=protocol)
+    row = {"label": "Data", "source": f"{dataset} train split, {len(idx)} random molecules (seed {seed})",
+           **metrics}
+    write_json_atomic(cache, {"cache_key": key, "row": row})
+    return row

@@ -74,7 +74,7 @@ def _pct(row: dict, key: str, with_std: bool) -> str:
     return s
 
 
-def markdown(rows: Sequence[dict], title: str) -> str:
+def markdown(rows: Sequence[dict], title: str, data: dict | None = None) -> str:
     many_models = len({r["model"] for r in rows}) > 1
     many_steps = len({steps_label(r["steps"]) for r in rows}) > 1
     with_std = any(r.get("std") for r in rows)
@@ -83,6 +83,11 @@ def markdown(rows: Sequence[dict], title: str) -> str:
     lines = [f"**{title}**", "", "| " + " | ".join(cols) + " |",
              "|" + "|".join(["---"] * (len(cols) - len(TABLE_COLUMNS) - 1) + ["---:"] * (len(TABLE_COLUMNS) + 1)) + "|"]
     partial = False
+    if data is not None:
+        lead = (["Data"] if many_models else []) + (["–"] if many_models else ["Data"]) \
+            + (["–"] if many_steps else [])
+        lines.append("| " + " | ".join(lead + [_pct(data, k, False) for _, k in TABLE_COLUMNS]
+                                        + [str(data.get("n_molecules"))]) + " |")
     for r in rows:
         cells = ([r["model"]] if many_models else []) + [r["label"]] \
             + ([steps_label(r["steps"])] if many_steps else [])
@@ -95,6 +100,8 @@ def markdown(rows: Sequence[dict], title: str) -> str:
         lines.append("| " + " | ".join(cells) + " |")
     if partial:
         lines += ["", "\\* incomplete: only the finished shards are scored; rerun the same command to resume."]
+    if data is not None:
+        lines += ["", f"Data: {data['source']}, scored the same way."]
     if with_std:
         lines += ["", "± : standard deviation over seeds; the value is computed on all seeds' molecules together."]
     return "\n".join(lines) + "\n"
@@ -114,12 +121,12 @@ def to_csv(rows: Sequence[dict]) -> str:
 
 
 def write_reports(store: Store, plan: BenchPlan, rows: list[dict], *, run_hash: str, protocol: str,
-                  figures: Sequence[str] = ()) -> dict:
+                  figures: Sequence[str] = (), data: dict | None = None) -> dict:
     title = "stomax bench — " + header(plan, rows, protocol)
-    md = markdown(rows, title)
+    md = markdown(rows, title, data)
     doc = {"stomax_version": rows[0].get("stomax_version") if rows else None, "run_hash": run_hash,
            "generated": utcnow(), "header": title, "config": plan.config(), "protocol": protocol,
-           "figures": list(figures), "rows": rows}
+           "figures": list(figures), "data_row": data, "rows": rows}
     write_json_atomic(store.root / "results.json", doc)
     write_text_atomic(store.root / "results.md", md + "".join(f"\n![{f}]({f})\n" for f in figures))
     write_text_atomic(store.root / "results.csv", to_csv(rows))

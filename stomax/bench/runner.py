@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable, Sequence
 
+from .evaluation import data_row as evaluation_data_row
 from .evaluation import evaluate_cell
 from .executors import EXECUTORS, import_ray, run_local, run_ray
 from .grid import BenchConfigError, expand, parse_param, parse_samplers, parse_seeds, parse_steps
@@ -38,8 +39,8 @@ def run_bench(*, model: str = "embedded", checkout: str | None = None,
               shard_size: int | None = None, out: str | Path | None = None,
               dataset: str | None = None, protocol: str = "edm", executor: str = "local",
               device: str = "cpu", plugins: Sequence[str] = (), ray_address: str | None = None,
-              ray_num_cpus: int | None = None, novelty: bool = False, progress: bool = True,
-              echo: Callable[[str], None] = print) -> dict:
+              ray_num_cpus: int | None = None, novelty: bool = False, data_row: bool = True,
+              progress: bool = True, echo: Callable[[str], None] = print) -> dict:
     """Run (or resume) a bench and write its reports.  Returns ``{"out", "rows", "markdown",
     "figures", "sampled", "reused"}``."""
     if executor not in EXECUTORS:
@@ -97,13 +98,14 @@ def run_bench(*, model: str = "embedded", checkout: str | None = None,
             del model_obj
             run_ray(todo, plugins=list(plugins), address=ray_address, num_cpus=ray_num_cpus,
                     progress=progress)
-    result = render_report(store.root, protocol=protocol, novelty=novelty, progress=progress, echo=echo)
+    result = render_report(store.root, protocol=protocol, novelty=novelty, data_row=data_row,
+                           progress=progress, echo=echo)
     result.update(sampled=len(todo), reused=reused)
     return result
 
 
 def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = False,
-                  plugins: Sequence[str] = (), progress: bool = True,
+                  data_row: bool = True, plugins: Sequence[str] = (), progress: bool = True,
                   echo: Callable[[str], None] = print) -> dict:
     """Score the shards in ``out`` (merged per cell) and (re)write results.{json,md,csv} and the
     interpolation figure.  Needs no model: only ``bench.json`` and the shards."""
@@ -127,7 +129,10 @@ def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = Fal
     rows = build_rows(plan, store, evaluated, labels, run_hash)
     title = header(plan, rows, protocol)
     figures = draw_interpolation(rows, store.root, title=f"{plan.dataset.upper()}, {plan.model.label}")
-    rep = write_reports(store, plan, rows, run_hash=run_hash, protocol=protocol, figures=figures)
+    data = (evaluation_data_row(store, plan.dataset, plan.n_samples * len(plan.seeds), protocol=protocol)
+            if data_row else None)
+    rep = write_reports(store, plan, rows, run_hash=run_hash, protocol=protocol, figures=figures,
+                        data=data)
     echo(rep["markdown"])
     for f in figures:
         echo(f"figure: {store.root / f}")
