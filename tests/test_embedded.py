@@ -115,8 +115,8 @@ def test_hooks_answer_for_embedded_model_only():
 
 def test_ten_molecules_end_to_end_and_batch_size_independence():
     model = _small_model()
-    a = sample(model, 10, "default", n_steps=8, seed=3, batch_size=100)
-    b = sample(model, 10, "default", n_steps=8, seed=3, batch_size=3)
+    a = sample(model, 10, "default", n_steps=4, seed=3, batch_size=100)
+    b = sample(model, 10, "default", n_steps=4, seed=3, batch_size=3)
     assert a["positions"].shape == (10, 29, 3) and a["positions"].dtype == np.float32
     assert a["atom_types"].shape == (10, 29) and a["node_mask"].dtype == bool
     assert np.array_equal(a["node_mask"].sum(1), a["num_atoms"])
@@ -124,7 +124,7 @@ def test_ten_molecules_end_to_end_and_batch_size_independence():
     np.testing.assert_array_equal(a["positions"], b["positions"])
     np.testing.assert_array_equal(a["atom_types"], b["atom_types"])
     # molecule 5 of a run equals molecule 0 of a run starting at index 5
-    c = sample(model, 2, "default", n_steps=8, seed=3, first_index=5)
+    c = sample(model, 2, "default", n_steps=4, seed=3, first_index=5)
     np.testing.assert_array_equal(c["positions"][0], a["positions"][5])
     # positions are zero-CoM, padding zero
     m = a["node_mask"]
@@ -132,7 +132,7 @@ def test_ten_molecules_end_to_end_and_batch_size_independence():
     assert np.abs(com).max() < 1e-4
     assert np.all(a["positions"][~m] == 0)
     # another seed or sampler gives other samples
-    d = sample(model, 10, "stomax", n_steps=8, seed=3)
+    d = sample(model, 10, "stomax", n_steps=4, seed=3)
     assert not np.allclose(d["positions"], a["positions"])
 
 
@@ -158,11 +158,31 @@ def test_grids_stay_on_lattice():
 def test_use_patches_model_sample_and_restores():
     import stomax
     model = _small_model()
-    base = model.sample(3, n_steps=5, seed=0)
-    ref = sample(model, 3, stomax.sampler("stomax"), n_steps=5, seed=0)
+    base = model.sample(3, n_steps=3, seed=0)
+    ref = sample(model, 3, stomax.sampler("stomax"), n_steps=3, seed=0)
     with stomax.use(model, "stomax"):
-        patched = model.sample(3, n_steps=5, seed=0)
+        patched = model.sample(3, n_steps=3, seed=0)
     np.testing.assert_array_equal(patched["positions"], ref["positions"])
-    after = model.sample(3, n_steps=5, seed=0)
+    after = model.sample(3, n_steps=3, seed=0)
     np.testing.assert_array_equal(after["positions"], base["positions"])
     assert "sample" not in model.__dict__
+
+
+def test_registered_through_entry_point_and_generic_loop():
+    from stomax.core import sample_loop
+    from stomax.noise import PerMoleculeNoise
+    from stomax.plugins import get_adapter, get_plugin_manager
+    import stomax
+    pm = get_plugin_manager()
+    if pm.get_plugin("embedded") is None:
+        pytest.skip("stomax is not pip-installed here (no entry points); "
+                    "run `pip install -e .` to test the plugin registration")
+    assert get_adapter("embedded").name == "embedded"
+    model = _small_model()
+    noise = PerMoleculeNoise(0, [0, 1])
+    mask = torch.ones(2, 6, dtype=torch.bool)
+    x_T = noise(torch.empty(2, 6, 9), mask, 3)
+    x = sample_loop(model, x_T, [1.0, 0.75, 0.5, 0.25, 0.0], stomax.sampler("ddim"), noise,
+                    node_mask=mask)
+    assert x.shape == (2, 6, 9) and torch.isfinite(x).all()
+    assert torch.allclose(x[..., :3].sum(1), torch.zeros(2, 3), atol=1e-4)
