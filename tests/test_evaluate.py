@@ -137,6 +137,9 @@ def test_merge_reports_uniqueness_on_merged_set(sample):
     assert merged.metrics["n_molecules"] == 160
     with pytest.raises(ValueError):
         merge_reports([a, evaluate(P, T, M, protocol="revisited")])
+    # shards saved as JSON in other processes merge the same way
+    again = merge_reports([Report.from_json(a.to_json(molecules=True)), Report.from_json(b.to_json(molecules=True))])
+    assert again.metrics == merged.metrics
 
 
 def test_bad_arguments_raise_clear_errors(sample):

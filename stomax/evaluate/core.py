@@ -71,6 +71,20 @@ class Report:
     def to_json(self, molecules: bool = False, **kw) -> str:
         return json.dumps(self.to_dict(molecules), **kw)
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "Report":
+        """Inverse of ``to_dict(molecules=True)`` (e.g. shards saved as JSON)."""
+        if "molecules" not in d:
+            raise ValueError("this report was saved without per-molecule records; "
+                             "save shards with to_json(molecules=True) to merge them")
+        mols = [MoleculeRecord(**m) for m in d["molecules"]]
+        metrics = {k: v for k, v in d.items() if k != "molecules"}
+        return cls(metrics, mols, metrics.get("dataset", "qm9"), metrics.get("protocol", "edm"))
+
+    @classmethod
+    def from_json(cls, text: str) -> "Report":
+        return cls.from_dict(json.loads(text))
+
     def table(self) -> str:
         m = self.metrics
         rows = [("atom stability", "atom_stability"), ("molecule stability", "mol_stability"),
