@@ -21,6 +21,8 @@ draws, a different but equivalent arithmetic: see ``tests/test_adapter_edm_integ
 """
 from __future__ import annotations
 
+import os
+import sys
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +50,7 @@ class _Run:
     model: Any
     lattice: list[int] | None  # ascending integer timesteps on the native lattice, or None
     T: int  # the model's native number of timesteps
+    steps: int = 0  # steps made through the family rule
 
 
 _LOCAL = threading.local()
@@ -97,8 +100,6 @@ class EDMAdapter(Adapter):
         return super().claims(target) and not self._is_fork(cls)
 
     def default_target(self):
-        import sys
-
         for modname, mod in list(sys.modules.items()):
             if mod is None or not (modname == self.module or modname.endswith("." + self.module)):
                 continue
@@ -137,6 +138,12 @@ class EDMAdapter(Adapter):
         return False
 
     # -------------------------------------------------------------------- the step
+    @staticmethod
+    def _count(model) -> None:
+        run = _current_run(model)
+        if run is not None:
+            run.steps += 1
+
     def _times(self, model, s, t):
         """Remap (s, t) of a patched ``sample`` loop running with ``model.T = K`` onto the
         native lattice points of the K-step grid."""
@@ -159,6 +166,7 @@ class EDMAdapter(Adapter):
 
     def family_step(self, model, sampler, s, t, zt, node_mask, edge_mask, context, fix_noise=False):
         """One reverse step ``zt -> zs`` with ``sampler`` (EDM: all channels)."""
+        self._count(model)
         s, t = self._times(model, s, t)
         coeffs = self._coefficients(model, s, t, zt)
         eps = self.network_eps(model, zt, t, node_mask, edge_mask, context)
@@ -229,6 +237,10 @@ class EDMAdapter(Adapter):
                     del self.sample_combined_position_feature_noise
                 _runs().remove(run)
             ap.molecules_seen += int(n_samples)
+            if os.environ.get("STOMAX_VERBOSE"):
+                print(f"stomax: {adapter.name} sampled {int(n_samples)} molecules, {run.steps} steps with "
+                      f"{sampler.label()}" + (f" on a {len(lattice) - 1}-step lattice grid" if lattice else ""),
+                      file=sys.stderr)
             return out
 
         sample.__wrapped__ = native

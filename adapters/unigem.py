@@ -87,6 +87,7 @@ class UniGEMAdapter(EDMAdapter):
         if kwargs.get("pesudo_context") is not None:
             raise PatchError("stomax unigem: property guidance (pesudo_context) is not supported; "
                              "sample this model unpatched")
+        self._count(model)
         s, t = self._times(model, s, t)
         coeffs = self._coefficients(model, s, t, zt)
         out = self.network_eps(model, zt, t, node_mask, edge_mask, context)
