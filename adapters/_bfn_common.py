@@ -204,16 +204,17 @@ def family_update(sampler: Sampler, x_t: torch.Tensor, x0_hat: torch.Tensor, t: 
     is the same as projecting ``z``.
     """
     eps_hat = eps_from_x0(x_t, x0_hat, mu_t, sigma_t)
-    gamma, var = sampler.coefficients(mu_t, sigma_t, mu_s, sigma_s)
-    gamma, var = float(gamma), float(var)
-    if clamp_sender is not None and var > 0.0:
+    noise = None
+    if clamp_sender is not None:
+        gamma, var = (float(v) for v in sampler.coefficients(mu_t, sigma_t, mu_s, sigma_s))
         w = mu_s - (gamma * mu_t / sigma_t if sigma_t > 0.0 else 0.0)
-        c = math.sqrt(var) / w
-        y = torch.clamp(x0_hat + c * z, min=-clamp_sender, max=clamp_sender)
-        if project is not None:
-            y = project(y)
-        noise = (y - x0_hat) / c
-    else:
+        if var > 0.0 and w > 0.0:
+            c = math.sqrt(var) / w
+            y = torch.clamp(x0_hat + c * z, min=-clamp_sender, max=clamp_sender)
+            if project is not None:
+                y = project(y)
+            noise = (y - x0_hat) / c
+    if noise is None:
         noise = project(z) if project is not None else z
     state = StepState(x_t=x_t, node_mask=None, n_com_dims=0, x0_hat=x0_hat, t=t, s=s)
     return reverse_step(state, eps_hat, Coefficients(mu_t, sigma_t, mu_s, sigma_s), noise, sampler)
@@ -228,7 +229,7 @@ def resolve_first_step(options: dict) -> str:
 
 def warn_if_collapsed(coords: torch.Tensor, sampler: Sampler) -> None:
     """Warn, never silently return every atom at the origin."""
-    if coords.numel() > 3 and float(coords.abs().max()) == 0.0:
+    if coords.numel() > 3 and float(coords.detach().abs().max()) == 0.0:
         warnings.warn(f"sampler {sampler.label()}: every atom of the sample is at the origin "
                       "(a deterministic start from the all-zero BFN prior never moves); use "
                       "first_step='posterior'", StomaxWarning, stacklevel=3)
