@@ -322,6 +322,7 @@ class GeoBFNAdapter(Adapter):
         missing, relaxed ``torch.load``."""
         bfn.install_torch_scatter_standin()
         bfn.relax_torch_load()
+        _matplotlib_compat()
 
     # ------------------------------------------------------------------- bench hooks
     def load_model(self, model_path=None, checkout=None, device: str = "cpu"):
@@ -346,6 +347,11 @@ class GeoBFNAdapter(Adapter):
         cfg_file = next((p / "config.yaml" for p in [ckpt_path.parent, *ckpt_path.parents][:3]
                          if (p / "config.yaml").is_file()), None)
         cfg = yaml.safe_load(cfg_file.read_text()) if cfg_file else {}
+        base = _read_upstream_config(checkout)
+        for section in ("dataset", "dynamics"):
+            merged = dict(base.get(section) or {})
+            merged.update(cfg.get(section) or {})
+            cfg[section] = merged
         dyn = cfg.get("dynamics", {})
         ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         state = ckpt.get("state_dict", ckpt)
@@ -370,7 +376,7 @@ class GeoBFNAdapter(Adapter):
             "atomic_nb": list(ds.get("atomic_nb", [1, 6, 7, 8, 9])),
             "remove_h": bool(ds.get("remove_h", False)),
             "atom_decoder": list(ds.get("atom_decoder", QM9_ATOM_DECODER)),
-            "n_node_histogram": list(ds.get("n_node_histogram", _QM9_HISTOGRAM)),
+            "n_node_histogram": list(ds.get("n_node_histogram") or []),
             "pos_normalizer": float(ds.get("normalizer_dict", {}).get("pos", 2.0)),
         }
         return model
@@ -385,7 +391,12 @@ class GeoBFNAdapter(Adapter):
         from stomax.noise import molecule_seed
 
         info = getattr(model, "_stomax_info", {})
-        hist = np.asarray(info.get("n_node_histogram", _QM9_HISTOGRAM), dtype=np.float64)
+        if not info.get("n_node_histogram"):
+            raise SamplerValueError("geobfn sample_molecules needs the atom-count histogram of the "
+                                    "model's config: load the model with load_model()")
+        if isinstance(sampler, str):
+            sampler = stomax.sampler(sampler)
+        hist = np.asarray(info["n_node_histogram"], dtype=np.float64)
         hist = hist / hist.sum()
         atomic_nb = list(info.get("atomic_nb", [1, 6, 7, 8, 9]))
         remove_h = bool(info.get("remove_h", False))
@@ -413,12 +424,12 @@ class GeoBFNAdapter(Adapter):
                     traj = model(n_nodes=int(seg.numel()), edge_index=edges, sample_steps=n_steps,
                                  segment_ids=seg)
             x, h = traj[-1]
-            types = (h[:, :1].cpu() - anchors).abs().argmin(dim=-1)
+            kinds = (h[:, :1].cpu() - anchors).abs().argmin(dim=-1)
             start = 0
             for k, (i, n) in enumerate(zip(idx, sizes)):
                 positions[i, :n] = (x[start:start + n].detach().cpu().numpy() * scale)
-                atom_types[i, :n] = types[start:start + n].numpy()
-                charges[i, :n] = np.asarray(atomic_nb[remove_h:])[types[start:start + n].numpy()]
+                atom_types[i, :n] = kinds[start:start + n].numpy()
+                charges[i, :n] = np.asarray(atomic_nb[remove_h:])[kinds[start:start + n].numpy()]
                 node_mask[i, :n] = True
                 start += n
             done = idx[-1] + 1
@@ -436,6 +447,19 @@ class GeoBFNAdapter(Adapter):
         out["sigma1_charges"] = bfn.as_float(model.sigma1_charges)
         out["native_sample_steps"] = int(model.sample_steps)
         return out
+
+
+def _matplotlib_compat() -> None:
+    """GeoBFN's ``core/evaluation/visualization.py`` (run at the end of ``geobfn_train.py
+    --test``) uses ``Axes3D.w_xaxis``, removed in matplotlib 3.8: alias it to ``xaxis`` (and
+    y, z) when missing, so the upstream script finishes.  Nothing else is touched."""
+    try:
+        from mpl_toolkits.mplot3d import Axes3D
+    except Exception:  # noqa: BLE001 - no matplotlib: nothing to do
+        return
+    for axis in ("x", "y", "z"):
+        if not hasattr(Axes3D, f"w_{axis}axis"):
+            setattr(Axes3D, f"w_{axis}axis", property(lambda self, a=axis: getattr(self, f"{a}axis")))
 
 
 def _full_edges(sizes) -> torch.Tensor:
@@ -457,9 +481,30 @@ def _git_commit(checkout) -> str | None:
         return None
 
 
-# QM9 atom-count histogram of GeoBFN's configs/bfn4molgen.yaml (counts of molecules with n atoms)
-_QM9_HISTOGRAM = [0, 0, 0, 1, 4, 5, 9, 16, 49, 124, 362, 807, 1689, 3060, 5136, 7796, 10644, 13025,
-                  13364, 13832, 9482, 9970, 3393, 4848, 539, 1506, 48, 266, 0, 25]
+def _read_upstream_config(checkout) -> dict:
+    """The checkout's ``configs/bfn4molgen.yaml`` with GeoBFN's custom tags (``!ENV``, ``!SUB``,
+    ``!PATHJOIN``) read as plain values (``${name:-default}`` -> default); {} if unreadable."""
+    import re
+
+    import yaml
+
+    class _Loader(yaml.SafeLoader):
+        pass
+
+    def tag(loader, node):
+        if isinstance(node, yaml.ScalarNode):
+            v = loader.construct_scalar(node)
+            m = re.fullmatch(r"\$\{[^:}]*:-([^}]*)\}", str(v))
+            return yaml.safe_load(m.group(1)) if m else v
+        return None
+
+    for t in ("!ENV", "!SUB", "!PATHJOIN"):
+        _Loader.add_constructor(t, tag)
+    try:
+        return yaml.load((Path(checkout) / "configs" / "bfn4molgen.yaml").read_text(), Loader=_Loader) or {}
+    except (OSError, yaml.YAMLError):
+        return {}
+
 
 ADAPTER = GeoBFNAdapter()
 
@@ -503,3 +548,25 @@ def predict_eps(model, x_t, t, context):
         inference=True)
     ctx["x0_hat"] = (coord_pred, _charge_x0(model, k_hat))
     return bfn.predict_eps_from_x0(x_t, coord_pred, t, bfn.as_float(model.sigma1_coord))
+
+
+def _prepare_if_patched_process() -> None:
+    """``stomax run --repo geobfn`` loads this plugin (through ``$STOMAX_PATCH``) before GeoBFN's
+    ``bfn_base`` is imported, but ``autopatch.activate`` calls ``prepare_runtime`` only after
+    that import -- too late for a missing ``torch_scatter`` (imported at the top of
+    ``bfn_base``).  So, in such a process, the CPU workarounds run here, at plugin load."""
+    import json
+    import os
+
+    raw = os.environ.get("STOMAX_PATCH")
+    if not raw:
+        return
+    try:
+        repo = json.loads(raw).get("repo")
+    except (ValueError, AttributeError):
+        return
+    if repo == ADAPTER.name:
+        ADAPTER.prepare_runtime()
+
+
+_prepare_if_patched_process()
