@@ -120,8 +120,23 @@ class UniGEMAdapter(EDMAdapter):
         sample_p_zs_given_zt.__wrapped__ = native
         return sample_p_zs_given_zt
 
+    def _build_refuse(self, what: str):
+        def build(native, active):
+            def refuse(self, *args, **kwargs):
+                raise PatchError(f"stomax unigem: {what} is not supported under a stomax sampler; "
+                                 "sample this model unpatched")
+
+            refuse.__wrapped__ = native
+            return refuse
+
+        return build
+
     def patch_points(self, target) -> list[PatchPoint]:
         points = super().patch_points(target)
+        cls = target if isinstance(target, type) else type(target)
+        if hasattr(cls, "sample_p_zs_given_zt_annel_lang"):  # sample(annel_l=True): its own step
+            points.append(PatchPoint(target, "sample_p_zs_given_zt_annel_lang",
+                                     self._build_refuse("annealed Langevin sampling (annel_l)")))
         try:  # the BFN variant's points, owned by stomax_adapters.unigem_bfn
             from . import unigem_bfn
         except ImportError:
