@@ -342,7 +342,7 @@ def test_ray_executor_matches_local(tmp_path):
         import ray
     except ImportError:
         pytest.skip("ray is not installed (pip install 'stomax[ray]'); the Ray executor test needs it")
-    common = ["--samplers", "default,stomax", "--n-samples", 14, "--shard-size", 5, "--seeds", "0,1",
+    common = ["--samplers", "default,stomax", "--n-samples", 8, "--shard-size", 3, "--seeds", "0,1",
               "--steps", 20]
     bench(*common, "--batch-size", 3, "--out", tmp_path / "local")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
@@ -387,3 +387,15 @@ def test_embedded_model_tiny_bench_is_deterministic_across_batch_and_shard_sizes
     assert [r[:2] + r[3:] for r in numbers(tmp_path / "a")] == [r[:2] + r[3:] for r in numbers(tmp_path / "b")]
     man = json.loads(next((tmp_path / "a").glob("shards/*/s0_00000000_3.json")).read_text())
     assert man["model_info"]["checkpoint_sha256"] and man["model_info"]["dataset"] == "qm9"
+
+
+def test_default_out_is_derived_from_the_config_so_a_rerun_resumes(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    first = bench("--samplers", "stomax", "--n-samples", 6)
+    again = bench("--samplers", "stomax", "--n-samples", 6)
+    assert "1 already done, 0 to sample" in again.output
+    other = bench("--samplers", "stomax", "--n-samples", 7)
+    assert "0 already done" in other.output
+    runs = sorted(p.name for p in (tmp_path / "stomax-bench").iterdir())
+    assert len(runs) == 2 and all(r.startswith("benchfake-") for r in runs)
+    assert "stomax-bench/benchfake-" in first.output

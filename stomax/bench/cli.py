@@ -71,6 +71,9 @@ def _fail(exc: Exception):
 @click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
               help="local: this process; ray: one Ray task per shard (pip install 'stomax[ray]').")
 @click.option("--device", default="auto", show_default=True, help="cpu, cuda, cuda:1 or auto.")
+@click.option("--threads", type=click.IntRange(min=0), default=1, show_default=True,
+              help="torch CPU threads per sampling process (0 = torch's default). 1 is fastest on a "
+                   "busy machine and keeps local and Ray runs bit-identical.")
 @click.option("--ray-address", default=None, help="Ray cluster to join [default: $RAY_ADDRESS, "
                                                    "else a local Ray].")
 @click.option("--ray-num-cpus", type=click.IntRange(min=1), default=None,
@@ -81,7 +84,7 @@ def _fail(exc: Exception):
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bars.")
 @click.pass_context
 def bench_command(ctx, model, checkout, samplers, params, steps, n_samples, seeds, batch_size,
-                  shard_size, out, dataset, protocol, novelty, data_row, executor, device, ray_address,
+                  shard_size, out, dataset, protocol, novelty, data_row, executor, device, threads, ray_address,
                   ray_num_cpus, plugins, report_only, progress):
     """Benchmark samplers on a trained model: the paper's table (and Fig. 1 for
     interpolation sweeps), from resumable shards.
@@ -102,7 +105,7 @@ def bench_command(ctx, model, checkout, samplers, params, steps, n_samples, seed
         run_bench(model=model, checkout=checkout, samplers=samplers, params=params, steps=steps,
                   n_samples=n_samples, seeds=seeds, batch_size=batch_size, shard_size=shard_size,
                   out=out, dataset=dataset, protocol=protocol, executor=executor,
-                  device=_device(device), plugins=plugins, ray_address=ray_address,
+                  device=_device(device), threads=threads, plugins=plugins, ray_address=ray_address,
                   ray_num_cpus=ray_num_cpus, novelty=novelty, data_row=data_row, progress=progress,
                   echo=click.echo)
     except StomaxError as exc:

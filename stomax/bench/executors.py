@@ -1,8 +1,9 @@
 """Executors: who runs the shards.  ``local`` (default): this process, one shard after another,
 the model loaded once.  ``ray``: one Ray task per shard (``num_gpus=1`` per task when the
-cluster has GPUs), each worker loading the model once.  Both run
-:func:`stomax.bench.worker.run_shard`, so they write the same files; there is no scheduler of
-our own beyond Ray's.
+cluster has GPUs), each worker loading the model once and returning its samples, which this
+process writes as they arrive.  Both sample through :func:`stomax.bench.worker.sample_shard`
+and store through :meth:`stomax.bench.store.Store.write_shard`, so they write the same files;
+there is no scheduler of our own beyond Ray's.
 """
 from __future__ import annotations
 
@@ -56,20 +57,22 @@ def run_local(tasks: Sequence[dict], adapter, model, *, progress: bool = True,
 _WORKER_MODELS: dict = {}
 
 
-def _ray_worker(task: dict, plugins: list, device: str) -> dict:
-    """Body of one Ray task (runs in a Ray worker process)."""
+def _ray_worker(task: dict, plugins: list, device: str) -> tuple[dict, dict]:
+    """Body of one Ray task (runs in a Ray worker process): sample, return (arrays, manifest);
+    the driver writes the shard, so workers need no shared filesystem."""
     from ..plugins import get_adapter
-    from .worker import load_plugins, run_shard
+    from .worker import load_plugins, sample_shard, set_threads
 
     load_plugins(plugins)
+    set_threads(task.get("threads"), device)
     m = task["model"]
     key = (m["adapter"], m.get("path"), m.get("checkout"), device)
     if key not in _WORKER_MODELS:
         adapter = get_adapter(m["adapter"])
         _WORKER_MODELS[key] = (adapter, adapter.load_model(m.get("path"), m.get("checkout"), device))
     adapter, model = _WORKER_MODELS[key]
-    task = {**task, "device": device}
-    return run_shard(adapter, model, task)
+    task = {**task, "device": device, "executor": "ray"}
+    return sample_shard(adapter, model, task)
 
 
 def import_ray():
@@ -84,7 +87,10 @@ def run_ray(tasks: Sequence[dict], *, plugins: Sequence[str] = (), address: str 
             num_cpus: int | None = None, progress: bool = True,
             on_done: Callable[[dict], None] | None = None) -> list[dict]:
     """Run ``tasks`` as Ray tasks.  Connects to ``address`` (or ``RAY_ADDRESS``) when given,
-    else starts a local Ray with ``num_cpus``.  Shards finished before an error stay on disk."""
+    else starts a local Ray with ``num_cpus``.  Workers return their samples and this process
+    writes the shards, as they finish; those finished before an error or a kill stay on disk."""
+    from .worker import store_shard
+
     ray = import_ray()
     started_here = False
     if not ray.is_initialized():
@@ -110,7 +116,8 @@ def run_ray(tasks: Sequence[dict], *, plugins: Sequence[str] = (), address: str 
                     ready, _ = ray.wait(list(pending), num_returns=1)
                     for r in ready:
                         t = pending.pop(r)
-                        m = ray.get(r)
+                        arrays, manifest = ray.get(r)
+                        m = store_shard(t, arrays, manifest)
                         bar.update(t["ref"]["count"])
                         manifests.append(m)
                         if on_done is not None:

@@ -13,7 +13,7 @@ from .plan import DEFAULT_SHARD_SIZE, BenchPlan, parse_model, plan_from_record
 from .plots import draw_interpolation
 from .report import build_rows, header, write_reports
 from .store import BenchStoreError, Store
-from .worker import load_plugins
+from .worker import load_plugins, set_threads
 
 #: the out-of-the-box run: the embedded model, a few minutes on 2 CPU cores
 DEFAULT_SAMPLERS = "default,stomax,ddim"
@@ -39,7 +39,8 @@ def run_bench(*, model: str = "embedded", checkout: str | None = None,
               shard_size: int | None = None, out: str | Path | None = None,
               dataset: str | None = None, protocol: str = "edm", executor: str = "local",
               device: str = "cpu", plugins: Sequence[str] = (), ray_address: str | None = None,
-              ray_num_cpus: int | None = None, novelty: bool = False, data_row: bool = True,
+              ray_num_cpus: int | None = None, threads: int | None = 1,
+              novelty: bool = False, data_row: bool = True,
               progress: bool = True, echo: Callable[[str], None] = print) -> dict:
     """Run (or resume) a bench and write its reports.  Returns ``{"out", "rows", "markdown",
     "figures", "sampled", "reused"}``."""
@@ -50,6 +51,7 @@ def run_bench(*, model: str = "embedded", checkout: str | None = None,
     if batch_size < 1:
         raise BenchConfigError(f"--batch-size must be >= 1, got {batch_size}")
     load_plugins(plugins)
+    set_threads(threads, device)
     cells = expand(parse_samplers(samplers), [parse_param(p) for p in params], parse_steps(steps))
     seed_list = parse_seeds(seeds)
     mspec = parse_model(model, checkout)
@@ -86,7 +88,8 @@ def run_bench(*, model: str = "embedded", checkout: str | None = None,
                 continue
             todo.append({"ref": ref.as_dict(), "cell": {"sampler": c.sampler, "params": c.params, "steps": c.steps},
                          "run_hash": run_hash, "model": mspec.as_dict(), "model_info": info,
-                         "out": str(store.root.resolve()), "batch_size": int(batch_size), "device": device})
+                         "out": str(store.root.resolve()), "batch_size": int(batch_size), "device": device,
+                         "threads": threads})
     total = len(todo) + reused
     echo(f"stomax bench: {len(cells)} cell(s) x {len(seed_list)} seed(s) x {n_samples} molecules "
          f"-> {total} shard(s) in {store.root} ({reused} already done, {len(todo)} to sample; "

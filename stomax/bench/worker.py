@@ -49,6 +49,17 @@ def _cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
+def set_threads(threads: int | None, device: str = "cpu") -> None:
+    """CPU threads per sampling process.  1 by default: an oversubscribed machine (other jobs,
+    several workers) runs multi-threaded small-batch torch many times slower, and the same
+    thread count everywhere keeps local and Ray samples bit-identical.  0 / None: torch's own."""
+    if threads and str(device).startswith("cpu"):
+        import torch
+
+        if torch.get_num_threads() != int(threads):
+            torch.set_num_threads(int(threads))
+
+
 def load_plugins(plugins) -> None:
     """Import extra plugin modules / files given with ``--plugin`` (in every worker too)."""
     from .plugins import import_plugin
@@ -76,20 +87,14 @@ def check_arrays(out: Any, count: int, adapter_name: str) -> dict:
     return arrays
 
 
-def run_shard(adapter, model, task: dict, *, progress: Callable[[int], None] | None = None) -> dict:
-    """Sample the shard ``task`` describes with ``adapter`` / ``model`` and store it.
-
-    Returns its manifest.  A shard already on disk (same run hash) is not sampled again.
-    """
+def sample_shard(adapter, model, task: dict, *, progress: Callable[[int], None] | None = None
+                 ) -> tuple[dict, dict]:
+    """Sample the shard ``task`` describes with ``adapter`` / ``model``; returns ``(arrays,
+    manifest)`` without writing anything (a Ray worker needs no access to the output
+    directory: the driver stores what it returns)."""
     from ..noise import molecule_seed
 
-    store = Store(task["out"])
     ref = ShardRef(**task["ref"])
-    done = store.manifest(ref)
-    if done is not None and done.get("run_hash") == task["run_hash"]:
-        if progress is not None:
-            progress(ref.count)
-        return done
     info = canonical(adapter.describe_model(model) or {})
     expected = task.get("model_info") or {}
     for k in IDENTITY_KEYS:
@@ -121,8 +126,28 @@ def run_shard(adapter, model, task: dict, *, progress: Callable[[int], None] | N
         "seed_rule": "per-molecule generator seeded with stomax.noise.molecule_seed(seed, index)",
         "molecule_seeds": [molecule_seed(ref.seed, i) for i in idx],
         "batch_size": int(task["batch_size"]),
+        "executor": task.get("executor", "local"),
         "env": environment(task.get("device", "cpu")),
         "timing": {"started": started, "finished": utcnow(), "seconds": round(seconds, 4),
                    "molecules_per_second": round(ref.count / seconds, 4) if seconds > 0 else None},
     }
+    return arrays, manifest
+
+
+def store_shard(task: dict, arrays: dict, manifest: dict) -> dict:
+    """Write a sampled shard into the task's output directory (samples first, manifest last)."""
+    return Store(task["out"]).write_shard(ShardRef(**task["ref"]), arrays, manifest)
+
+
+def run_shard(adapter, model, task: dict, *, progress: Callable[[int], None] | None = None) -> dict:
+    """Sample and store one shard; a shard already on disk (same run hash) is not redone.
+    Returns its manifest."""
+    store = Store(task["out"])
+    ref = ShardRef(**task["ref"])
+    done = store.manifest(ref)
+    if done is not None and done.get("run_hash") == task["run_hash"]:
+        if progress is not None:
+            progress(ref.count)
+        return done
+    arrays, manifest = sample_shard(adapter, model, task, progress=progress)
     return store.write_shard(ref, arrays, manifest)
