@@ -227,3 +227,23 @@ def test_bench_methods_on_an_upstream_model_dir(edm, tmp_path):
     desc = ad.describe_model(loaded)
     assert desc["dataset"] == "qm9" and len(desc["checkpoint_sha256"]) == 64
     assert desc["upstream_commit"] is None or len(desc["upstream_commit"]) == 40
+
+
+def test_n_steps_500_equals_edms_own_strided_sampler(edm):
+    """``n_steps=500`` on T=1000 is the strided lattice grid: it reproduces EDM run with
+    ``model.T = 500`` (its own 500-step sampler on the 1000-entry table)."""
+    root = edm[0]
+    m, _, _ = _upstream.build_model(root, _upstream.tiny_args("edm", timesteps=1000), seed=1)
+    tame(m)
+    nm, em = batch()
+    m.T = 500
+    torch.manual_seed(6)
+    x0, h0 = m.sample(3, 6, nm, em, None)
+    m.T = 1000
+    torch.manual_seed(6)
+    with stomax.use(m, "default", options={"n_steps": 500}):
+        x1, h1 = m.sample(3, 6, nm, em, None)
+    assert m.T == 1000
+    d = (x0 - x1).abs().max().item()
+    print(f"EDM default n_steps=500 vs EDM with T=500, tamed: max |diff| {d:.2e}")
+    assert d < 1e-4 and torch.equal(h0["categorical"], h1["categorical"])
