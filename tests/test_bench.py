@@ -399,3 +399,16 @@ def test_default_out_is_derived_from_the_config_so_a_rerun_resumes(tmp_path, mon
     runs = sorted(p.name for p in (tmp_path / "stomax-bench").iterdir())
     assert len(runs) == 2 and all(r.startswith("benchfake-") for r in runs)
     assert "stomax-bench/benchfake-" in first.output
+
+
+def test_shards_of_another_run_are_never_mixed_in(tmp_path):
+    out = tmp_path / "run"
+    bench("--samplers", "stomax", "--n-samples", 10, "--shard-size", 5, "--out", out)
+    man = next(out.glob("shards/*/s0_00000005_5.json"))
+    m = json.loads(man.read_text())
+    m["run_hash"] = "0" * 16  # e.g. left over after someone deleted bench.json and changed the config
+    man.write_text(json.dumps(m))
+    res = CliRunner().invoke(bench_command, ["report", "--out", str(out), "--no-progress", "--no-data-row"])
+    assert res.exit_code == 0 and "5/10*" in res.output
+    res = bench("--samplers", "stomax", "--n-samples", 10, "--shard-size", 5, "--out", out)
+    assert "1 already done, 1 to sample" in res.output and results(out)["rows"][0]["complete"]

@@ -59,10 +59,10 @@ def _std(values) -> float | None:
 
 def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, protocol: str,
                   reference_smiles=None, reference_id: str | None = None,
-                  allow_partial: bool = True) -> dict:
+                  allow_partial: bool = True, run_hash: str | None = None) -> dict:
     """Score the finished shards among ``refs`` (one cell).  Returns ``{"metrics", "per_seed",
     "std", "n", "n_expected", "complete", "sampling_seconds", "env", "model_info"}``."""
-    done = [r for r in refs if store.manifest(r) is not None]
+    done = [r for r in refs if store.is_done(r, run_hash)]  # shards of another run never count
     complete = len(done) == len(refs)
     n_expected = sum(r.count for r in refs)
     if not done or (not complete and not allow_partial):

@@ -17,7 +17,7 @@ from .worker import load_plugins, set_threads
 
 #: the out-of-the-box run: the embedded model, a few minutes on 2 CPU cores
 DEFAULT_SAMPLERS = "default,stomax,ddim"
-DEFAULT_N_SAMPLES = 200
+DEFAULT_N_SAMPLES = 100
 DEFAULT_STEPS = "50"
 DEFAULT_BATCH_SIZE = 100
 
@@ -128,7 +128,8 @@ def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = Fal
     for cell in tqdm(plan.cells, desc="scoring", unit="cell", disable=not progress, dynamic_ncols=True):
         key = cell.key()
         evaluated[key] = evaluate_cell(store, plan.shards_of_key(key), dataset=plan.dataset,
-                                       protocol=protocol, reference_smiles=reference, reference_id=ref_id)
+                                       protocol=protocol, reference_smiles=reference, reference_id=ref_id,
+                                       run_hash=run_hash)
     rows = build_rows(plan, store, evaluated, labels, run_hash)
     title = header(plan, rows, protocol)
     figures = draw_interpolation(rows, store.root, title=f"{plan.dataset.upper()}, {plan.model.label}")
