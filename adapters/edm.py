@@ -272,7 +272,9 @@ class EDMAdapter(Adapter):
     def load_model(self, model_path=None, checkout=None, device: str = "cpu"):
         """Build the model with the checkout's own ``qm9.models.get_model`` from
         ``MODEL_PATH/args.pickle`` and load ``generative_model_ema.npy`` (or
-        ``generative_model.npy`` when ``args.ema_decay == 0``), as ``eval_analyze.py`` does."""
+        ``generative_model.npy`` when ``args.ema_decay == 0``), as ``eval_analyze.py`` does.
+        ``model_path`` may also name one checkpoint file in that directory (UniGEM's
+        ``--checkpoint_epoch``: ``generative_model_ema_2000.npy``)."""
         import os
         import pickle
 
@@ -285,7 +287,10 @@ class EDMAdapter(Adapter):
                                     f"(pass checkout= or set STOMAX_{self.name.upper()}_REPO)")
         self.prepare_runtime()
         qm9_models, qm9_sampling, datasets_config = self._import(checkout)
-        model_path = Path(model_path)
+        model_path = Path(model_path).expanduser()
+        weights = None
+        if model_path.is_file():  # a specific checkpoint, e.g. UniGEM's generative_model_ema_2000.npy
+            weights, model_path = model_path, model_path.parent
         with open(model_path / "args.pickle", "rb") as fh:
             args = pickle.load(fh)
         self._fix_args(args)
@@ -294,6 +299,8 @@ class EDMAdapter(Adapter):
         dataset_info = datasets_config.get_dataset_info(args.dataset, args.remove_h)
         model, nodes_dist, prop_dist = qm9_models.get_model(args, args.device, dataset_info, None)
         fn = "generative_model_ema.npy" if getattr(args, "ema_decay", 0) > 0 else "generative_model.npy"
+        if weights is not None:
+            fn = weights.name
         state = torch.load(model_path / fn, map_location=args.device)
         model.load_state_dict(state)
         model.to(args.device)
