@@ -54,14 +54,20 @@ class BondModel:
 
 
 def stability_distances(P: np.ndarray) -> np.ndarray:
-    """(B,n,3) -> (B,n,n) distances in pm, EDM ``check_stability`` arithmetic."""
+    """(B,n,3) -> (B,n,n) distances in pm, EDM ``check_stability`` arithmetic:
+    ``sqrt((dx*dx + dy*dy) + dz*dz) * 100`` in the input precision."""
     one_hundred = P.dtype.type(100)
     with np.errstate(all="ignore"):
-        D = P[:, :, None, :] - P[:, None, :, :]
-        s = D[..., 0] * D[..., 0]
-        s = s + D[..., 1] * D[..., 1]
-        s = s + D[..., 2] * D[..., 2]
-        return np.sqrt(s) * one_hundred
+        X = np.ascontiguousarray(P.transpose(2, 0, 1))  # (3, B, n)
+        d = X[0][:, :, None] - X[0][:, None, :]
+        s = d * d
+        for c in (1, 2):
+            np.subtract(X[c][:, :, None], X[c][:, None, :], out=d)
+            np.multiply(d, d, out=d)
+            np.add(s, d, out=s)
+        np.sqrt(s, out=s)
+        np.multiply(s, one_hundred, out=s)
+        return s
 
 
 def graph_distances(P: np.ndarray) -> np.ndarray:

@@ -387,13 +387,14 @@ def evaluate(positions, atom_types, node_mask=None, *, dataset: str = "qm9", pro
 
     records = []
     res_iter = iter(results)
-    todo_set = is_todo
+    nat_l, todo_l, nst_l = nat.tolist(), is_todo.tolist(), n_stable.tolist()
+    Rec = MoleculeRecord
     for m in range(M):
-        n = int(nat[m])
-        if todo_set[m]:
+        n = nat_l[m]
+        if todo_l[m]:
             valid, smi, full, nfrag, reason, rev_stable = next(res_iter)
-            ns = int(n_stable[m]) if rev_stable is None else int(rev_stable)
-            records.append(MoleculeRecord(ns == n, ns, n, bool(valid), smi, reason, full, nfrag))
+            ns = nst_l[m] if rev_stable is None else int(rev_stable)
+            records.append(Rec(ns == n, ns, n, bool(valid), smi, reason, full, nfrag))
             continue
         if n == 0:
             reason = "no atoms"
@@ -404,7 +405,7 @@ def evaluate(positions, atom_types, node_mask=None, *, dataset: str = "qm9", pro
             bad = np.nonzero(~known[m, :n])[0]
             reason = (f"unknown element: type index {int(Tc[m, bad[0]])} at atom {int(bad[0])} "
                       f"(decoder {'/'.join(decoder)})")
-        records.append(MoleculeRecord(False, int(n_stable[m]), n, False, None, reason, None, 0))
+        records.append(Rec(False, nst_l[m], n, False, None, reason, None, 0))
 
     metrics = compute_metrics(records, dataset=dataset, protocol=protocol, reference=ref)
     return Report(metrics, records, dataset, protocol)
