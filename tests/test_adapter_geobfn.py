@@ -30,6 +30,23 @@ def upstream(request):
     torch.set_num_threads(1)  # tiny tensors: intra-op threads only contend on a busy CPU
     yield repo, mod
     torch.set_num_threads(threads)
+    _forget_checkout(repo)
+
+
+def _forget_checkout(repo):
+    """Drop GeoBFN's modules (its ``core`` is a namespace package) and its sys.path entry, so
+    tests importing other checkouts in the same process do not trip over them."""
+    import sys
+
+    root = str(repo)
+    for name in list(sys.modules):
+        if name.split(".", 1)[0] != "core":
+            continue
+        f = getattr(sys.modules[name], "__file__", None)
+        if f is None or str(f).startswith(root):
+            del sys.modules[name]
+    while root in sys.path:
+        sys.path.remove(root)
 
 
 def _tiny(mod, seed=0, **kw):

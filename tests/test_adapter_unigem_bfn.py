@@ -152,3 +152,25 @@ def test_refusals_and_other_samplers(models):
         assert not math.isnan(float(traj[-1][1].float().sum()))
     traj, _ = _patched(m, "sample_bfn", 6, 0, stomax.sampler("stomax", rng="per_molecule", seed=1))
     assert len(traj) == 7
+
+
+def test_sample_molecules_bfn(models, tmp_path):
+    """UniGEMAdapter.sample_molecules on a BFN model goes through unigem_bfn.sample_molecules:
+    arrays in the bench format, every molecule of each batch kept, batch-independent seeds."""
+    import numpy as np
+
+    from stomax_adapters import _upstream
+    from stomax_adapters.unigem import ADAPTER
+
+    m = models[1]
+    args = _upstream.tiny_args("unigem", nf=16, n_layers=2, bfn_schedule=1)
+    _upstream.save_model_dir(m, args, tmp_path / "model")
+    from conftest import upstream_repo
+    loaded = ADAPTER.load_model(tmp_path / "model", checkout=upstream_repo("unigem"))
+    s = stomax.sampler("stomax", rng="per_molecule", seed=1)
+    a = ADAPTER.sample_molecules(loaded, 3, s, n_steps=4, batch_size=2)
+    b = ADAPTER.sample_molecules(loaded, 3, s, n_steps=4, batch_size=3)
+    assert a["positions"].shape[0] == 3 and a["positions"].dtype == np.float32
+    assert a["node_mask"].dtype == bool and a["atom_types"].dtype == np.int64
+    assert (a["node_mask"].sum(1) > 0).all()
+    np.testing.assert_allclose(a["positions"], b["positions"], atol=1e-5)
