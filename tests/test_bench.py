@@ -53,7 +53,7 @@ def results(out) -> dict:
 
 def numbers(out) -> list[tuple]:
     """What must not change between equivalent runs: the cells and their metrics."""
-    return [(r["label"], r["steps"], r["cell_key"], r["n"], tuple(r[k] for k in METRICS))
+    return [(r["label"], r["steps"], r["row_key"], r["n"], tuple(r[k] for k in METRICS))
             for r in results(out)["rows"]]
 
 
@@ -62,9 +62,9 @@ def cell_samples(out) -> dict:
     store = Store(out)
     plan = plan_from_record(store.read_run())
     out_d = {}
-    for cell in plan.cells:
-        refs = sorted(plan.shards_of_key(cell.key()), key=lambda r: (r.seed, r.first_index))
-        out_d[cell.key()] = merge_arrays([store.load_shard(r)[0] for r in refs])
+    for _, _, key in plan.rows():
+        refs = sorted(plan.shards_of_key(key), key=lambda r: (r.seed, r.first_index))
+        out_d[key] = merge_arrays([store.load_shard(r)[0] for r in refs])
     return out_d
 
 
@@ -245,7 +245,7 @@ def test_report_on_unfinished_run_marks_partial_rows(tmp_path):
     victims[0].unlink()  # as if killed before this manifest was written
     res = CliRunner().invoke(bench_command, ["report", "--out", str(out), "--no-progress", "--no-data-row"])
     assert res.exit_code == 0, res.output
-    rows = {r["cell_key"]: r for r in results(out)["rows"]}
+    rows = {r["row_key"]: r for r in results(out)["rows"]}
     partial = rows[victims[0].parent.name]
     assert not partial["complete"] and partial["n"] == 15 and "15/20*" in res.output
     assert "incomplete" in res.output
@@ -412,3 +412,27 @@ def test_shards_of_another_run_are_never_mixed_in(tmp_path):
     assert res.exit_code == 0 and "5/10*" in res.output
     res = bench("--samplers", "stomax", "--n-samples", 10, "--shard-size", 5, "--out", out)
     assert "1 already done, 1 to sample" in res.output and results(out)["rows"][0]["complete"]
+
+
+def test_several_models_in_one_table(tmp_path):
+    other = tmp_path / "other_ckpt"
+    other.mkdir()
+    out = tmp_path / "run"
+    res = bench("--model", f"benchfake:{other}", "--samplers", "default,stomax", "--n-samples", 8,
+                "--out", out)
+    rows = results(out)["rows"]
+    assert [(r["model"], r["label"]) for r in rows] == [
+        ("benchfake", "default"), ("benchfake", "stomax"),
+        ("benchfake:other_ckpt", "default"), ("benchfake:other_ckpt", "stomax")]
+    assert len({r["row_key"] for r in rows}) == 4
+    assert "| Model | Sampler |" in res.output and "models benchfake" in res.output
+    assert len(list(out.glob("shards/*/s*.json"))) == 4
+
+
+def test_checkout_option_forms():
+    from stomax.bench.runner import checkout_for
+
+    assert checkout_for("edm:/m", ["/repo"]) == "/repo"
+    assert checkout_for("edm:/m", ["unigem=/u", "edm=/e"]) == "/e"
+    assert checkout_for("geobfn:/m", ["unigem=/u"]) is None
+    assert checkout_for("embedded", ["/repo"]) is None

@@ -36,11 +36,12 @@ def _fail(exc: Exception):
 
 @click.group("bench", invoke_without_command=True, epilog=_EPILOG,
              context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
-@click.option("--model", default="embedded", show_default=True,
+@click.option("--model", "models", multiple=True, default=("embedded",), show_default=True,
               help="embedded, or edm:PATH / unigem:PATH / geobfn:PATH (PATH = the upstream "
-                   "model/output directory).")
-@click.option("--checkout", type=click.Path(file_okay=False), default=None,
-              help="Upstream repository root [default: $STOMAX_<NAME>_REPO].")
+                   "model/output directory); repeat it to bench several models in one table.")
+@click.option("--checkout", "checkouts", multiple=True, metavar="DIR|NAME=DIR",
+              help="Upstream repository root [default: $STOMAX_<NAME>_REPO]; NAME=DIR when the "
+                   "models come from different codebases.")
 @click.option("--samplers", default=DEFAULT_SAMPLERS, show_default=True,
               help="Comma list of sampler names, optionally with fixed parameters: "
                    "'default,stomax,interp(p_prime=0.5)'.")
@@ -83,7 +84,7 @@ def _fail(exc: Exception):
 @click.option("--report-only", is_flag=True, help="Only re-render the reports from the shards in --out.")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bars.")
 @click.pass_context
-def bench_command(ctx, model, checkout, samplers, params, steps, n_samples, seeds, batch_size,
+def bench_command(ctx, models, checkouts, samplers, params, steps, n_samples, seeds, batch_size,
                   shard_size, out, dataset, protocol, novelty, data_row, executor, device, threads, ray_address,
                   ray_num_cpus, plugins, report_only, progress):
     """Benchmark samplers on a trained model: the paper's table (and Fig. 1 for
@@ -102,7 +103,7 @@ def bench_command(ctx, model, checkout, samplers, params, steps, n_samples, seed
             render_report(out, protocol=protocol, novelty=novelty, data_row=data_row, plugins=plugins,
                           progress=progress, echo=click.echo)
             return
-        run_bench(model=model, checkout=checkout, samplers=samplers, params=params, steps=steps,
+        run_bench(model=list(models), checkout=list(checkouts), samplers=samplers, params=params, steps=steps,
                   n_samples=n_samples, seeds=seeds, batch_size=batch_size, shard_size=shard_size,
                   out=out, dataset=dataset, protocol=protocol, executor=executor,
                   device=_device(device), threads=threads, plugins=plugins, ray_address=ray_address,

@@ -63,17 +63,32 @@ def parse_model(text: str, checkout: str | None = None) -> ModelSpec:
     return ModelSpec(name, resolved, checkout)
 
 
+def unique_labels(specs: list[ModelSpec]) -> list[str]:
+    """Row labels of the models: ``embedded``, ``edm:<dir name>``; repeats get ``#2``, ``#3``."""
+    labels, seen = [], {}
+    for m in specs:
+        lab = m.label
+        seen[lab] = seen.get(lab, 0) + 1
+        labels.append(lab if seen[lab] == 1 else f"{lab}#{seen[lab]}")
+    return labels
+
+
 @dataclass
 class BenchPlan:
-    model: ModelSpec
+    """Models x cells x seeds x chunks.  ``cells`` are the sampler cells of the grid; every
+    model gets all of them (a row is a (model, cell) pair, keyed by :meth:`row_key`)."""
+
+    models: list[ModelSpec]
     cells: list[Cell]
     seeds: list[int]
     n_samples: int
     dataset: str = "qm9"
     shard_size: int = DEFAULT_SHARD_SIZE
-    model_info: dict = field(default_factory=dict)  # adapter.describe_model(model)
-    #: the configuration as recorded in an existing bench.json (reports use it verbatim)
+    #: adapter.describe_model(model) of each model, by model label
+    model_infos: dict = field(default_factory=dict)
+    #: the configuration and row keys as recorded in an existing bench.json (reports reuse them)
     recorded_config: dict | None = None
+    recorded_keys: dict | None = None
 
     def __post_init__(self):
         if self.n_samples < 1:
@@ -84,13 +99,21 @@ class BenchPlan:
             raise BenchConfigError("the grid has no cells")
         if not self.seeds:
             raise BenchConfigError("no seeds")
+        if not self.models:
+            raise BenchConfigError("no --model")
+        self.labels = unique_labels(self.models)
+
+    # ----------------------------------------------------------------- identity
+    def model_entry(self, i: int) -> dict:
+        return {**self.models[i].as_dict(), "label": self.labels[i],
+                "info": self.model_infos.get(self.labels[i], {})}
 
     def config(self) -> dict:
         """The hashed configuration (JSON)."""
         if self.recorded_config is not None:
             return self.recorded_config
         return canonical({
-            "model": {**self.model.as_dict(), "info": self.model_info},
+            "models": [self.model_entry(i) for i in range(len(self.models))],
             "cells": [c.spec() for c in self.cells],
             "seeds": list(self.seeds),
             "n_samples": int(self.n_samples),
@@ -101,42 +124,51 @@ class BenchPlan:
     def run_hash(self) -> str:
         return config_hash(self.config())
 
-    def cell_by_key(self) -> dict[str, Cell]:
-        return {c.key(): c for c in self.cells}
+    def row_key(self, model_label: str, cell: Cell) -> str:
+        """Directory name of a row's shards: a hash of the model (spec + checkpoint) and the cell."""
+        if self.recorded_keys is not None:
+            return self.recorded_keys[(model_label, cell.key())]
+        i = self.labels.index(model_label)
+        return config_hash({"model": self.model_entry(i), "cell": cell.key()}, 12)
 
+    def rows(self) -> list[tuple[int, Cell, str]]:
+        """(model index, cell, row key) of every table row, models first, then the grid order."""
+        return [(i, c, self.row_key(lab, c)) for i, lab in enumerate(self.labels) for c in self.cells]
+
+    # ----------------------------------------------------------------- shards
     def chunks(self) -> list[tuple[int, int]]:
         return [(a, min(self.shard_size, self.n_samples - a))
                 for a in range(0, self.n_samples, self.shard_size)]
-
-    def shards(self, cell: Cell | None = None) -> list[ShardRef]:
-        cells = self.cells if cell is None else [cell]
-        return [r for c in cells for r in self.shards_of_key(c.key())]
 
     def shards_of_key(self, key: str) -> list[ShardRef]:
         return [ShardRef(key, s, a, n) for s in self.seeds for a, n in self.chunks()]
 
     def record(self) -> dict:
         """What ``bench.json`` stores: the configuration plus what the report needs to rebuild
-        the cells without the model."""
+        the rows without loading any model."""
         return {"config": self.config(),
-                "cells": [{"key": c.key(), "sampler": c.sampler, "params": canonical(c.params),
-                           "steps": c.steps, "label": c.label()} for c in self.cells]}
-
-
-def cells_from_record(record: dict) -> list[Cell]:
-    return [Cell(c["sampler"], c.get("params") or {}, c.get("steps"), stored_key=c["key"])
-            for c in record["cells"]]
+                "rows": [{"key": key, "model": self.labels[i], "cell_key": c.key(), "sampler": c.sampler,
+                          "params": canonical(c.params), "steps": c.steps, "label": c.label()}
+                         for i, c, key in self.rows()]}
 
 
 def plan_from_record(record: dict) -> BenchPlan:
     """Rebuild the plan of an existing run from its ``bench.json`` (for ``stomax bench report``)."""
     conf = record["config"]
-    m = conf["model"]
-    return BenchPlan(model=ModelSpec(m["adapter"], m.get("path"), m.get("checkout")),
-                     cells=cells_from_record(record), seeds=[int(s) for s in conf["seeds"]],
+    models = [ModelSpec(m["adapter"], m.get("path"), m.get("checkout")) for m in conf["models"]]
+    cells, seen = [], set()
+    for r in record["rows"]:
+        if r["cell_key"] not in seen:
+            seen.add(r["cell_key"])
+            cells.append(Cell(r["sampler"], r.get("params") or {}, r.get("steps"), stored_key=r["cell_key"]))
+    plan = BenchPlan(models=models, cells=cells, seeds=[int(s) for s in conf["seeds"]],
                      n_samples=int(conf["n_samples"]), dataset=conf.get("dataset", "qm9"),
-                     shard_size=int(conf["shard_size"]), model_info=m.get("info") or {},
-                     recorded_config=conf)
+                     shard_size=int(conf["shard_size"]),
+                     model_infos={m["label"]: m.get("info") or {} for m in conf["models"]},
+                     recorded_config=conf,
+                     recorded_keys={(r["model"], r["cell_key"]): r["key"] for r in record["rows"]})
+    plan.labels = [m["label"] for m in conf["models"]]
+    return plan
 
 
 def steps_label(steps: int | None) -> str:

@@ -3,7 +3,7 @@ p'' (Markov -> DDIM), drawn with matplotlib's Agg backend as PNG.
 
 Left panel: ``interp(p_prime=...)`` from StoMax (p' = 0) to Markov (p' = 1); right panel:
 ``interp(p_double_prime=...)`` from Markov (p'' = 1) to DDIM (p'' = 0), so Markov sits in the
-middle of the figure.  One figure per step count.
+middle of the figure.  One figure per model and step count.
 """
 from __future__ import annotations
 
@@ -18,10 +18,10 @@ METRICS = (("atom_stability", "atom stab."), ("mol_stability", "mol stab."),
 AXES = (("p_prime", "p'  (0 = StoMax, 1 = Markov)"), ("p_double_prime", "p''  (1 = Markov, 0 = DDIM)"))
 
 
-def _interp_points(rows: Sequence[dict], axis: str, steps) -> list[tuple[float, dict]]:
+def _interp_points(rows: Sequence[dict], axis: str, steps, model) -> list[tuple[float, dict]]:
     pts = []
     for r in rows:
-        if r["sampler"] != "interp" or r["steps"] != steps or axis not in r["params"]:
+        if r["sampler"] != "interp" or r["steps"] != steps or r["model"] != model or axis not in r["params"]:
             continue
         if r.get("atom_stability") is None:
             continue
@@ -40,23 +40,30 @@ def _with_shared_markov(panels: dict) -> dict:
     return {"p_prime": a, "p_double_prime": b}
 
 
+def _slug(text: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-_" else "-" for ch in text).strip("-")
+
+
 def draw_interpolation(rows: Sequence[dict], out_dir: Path, title: str = "") -> list[str]:
-    """Write ``interp[_<K>steps].png`` for every step count with an interpolation sweep; returns
+    """Write ``interp[_<model>][_<K>steps].png`` for every model and step count with an
+    interpolation sweep; returns
     the file names (relative to ``out_dir``)."""
-    steps_values = []
+    groups = []
     for r in rows:
-        if r["sampler"] == "interp" and r["steps"] not in steps_values:
-            steps_values.append(r["steps"])
-    if not steps_values:
+        if r["sampler"] == "interp" and (r["model"], r["steps"]) not in groups:
+            groups.append((r["model"], r["steps"]))
+    if not groups:
         return []
+    many_models = len({m for m, _ in groups}) > 1
+    many_steps = len({k for _, k in groups}) > 1
     import matplotlib
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 
     written = []
-    for steps in steps_values:
-        pts_by_axis = _with_shared_markov({a: _interp_points(rows, a, steps) for a, _ in AXES})
+    for model, steps in groups:
+        pts_by_axis = _with_shared_markov({a: _interp_points(rows, a, steps, model) for a, _ in AXES})
         panels = [(a, lab, pts_by_axis[a]) for a, lab in AXES if pts_by_axis[a]]
         if not panels:
             continue
@@ -76,10 +83,11 @@ def draw_interpolation(rows: Sequence[dict], out_dir: Path, title: str = "") -> 
         axs[0][0].set_ylabel("%")
         axs[0][-1].legend(loc="best", fontsize=8)
         n = panels[0][2][0][1]["n"]
-        fig.suptitle((title + ": " if title else "") + f"{steps_label(steps)} steps, {n} molecules per point",
-                     fontsize=10)
+        fig.suptitle((title + ", " if title else "") + f"{model}: {steps_label(steps)} steps, "
+                     f"{n} molecules per point", fontsize=10)
         fig.tight_layout()
-        name = "interp.png" if len(steps_values) == 1 else f"interp_{steps_label(steps)}steps.png"
+        name = "interp" + (f"_{_slug(model)}" if many_models else "") \
+            + (f"_{steps_label(steps)}steps" if many_steps else "") + ".png"
         with atomic_path(Path(out_dir) / name, suffix=".png") as tmp:
             fig.savefig(tmp, dpi=120, format="png")
         plt.close(fig)

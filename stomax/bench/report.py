@@ -8,7 +8,7 @@ from typing import Sequence
 
 from .grid import canonical_json
 from .plan import BenchPlan, steps_label
-from .store import Store, utcnow, write_json_atomic, write_text_atomic
+from .store import Store, utcnow, write_json_atomic, write_text_atomic  # noqa: F401
 
 #: (column title, metric key) of the paper-style table
 TABLE_COLUMNS = (("Atom stab. (%)", "atom_stability"), ("Mol stab. (%)", "mol_stability"),
@@ -26,19 +26,18 @@ def hardware_label(env: dict | None) -> str:
     return f"CPU {cpu} ({env.get('torch_threads')} torch threads, {env.get('cpu_count')} cores)"
 
 
-def build_rows(plan: BenchPlan, store: Store, evaluated: dict[str, dict], labels: dict[str, str],
+def build_rows(plan: BenchPlan, evaluated: dict[str, dict], labels: dict[str, str],
                run_hash: str) -> list[dict]:
     rows = []
-    for cell in plan.cells:
-        key = cell.key()
+    for i, cell, key in plan.rows():
         ev = evaluated[key]
         m = ev["metrics"] or {}
         row = {
-            "model": plan.model.label, "model_spec": plan.model.as_dict(),
+            "model": plan.labels[i], "model_spec": plan.models[i].as_dict(),
             "sampler": cell.sampler, "params": dict(cell.params), "label": labels[key],
             "steps": cell.steps, "seeds": list(plan.seeds), "n": ev["n"],
-            "n_expected": ev["n_expected"], "complete": ev["complete"], "cell_key": key,
-            "run_hash": run_hash,
+            "n_expected": ev["n_expected"], "complete": ev["complete"], "row_key": key,
+            "cell_key": cell.key(), "run_hash": run_hash,
         }
         for k in ("atom_stability", "mol_stability", "validity", "uniqueness", "valid_and_unique",
                   "novelty", "n_molecules", "n_atoms", "dataset", "protocol", "stomax_version"):
@@ -47,7 +46,7 @@ def build_rows(plan: BenchPlan, store: Store, evaluated: dict[str, dict], labels
         row["per_seed"] = ev.get("per_seed") or {}
         row["sampling_seconds"] = ev.get("sampling_seconds")
         row["env"] = ev.get("env")
-        row["model_info"] = ev.get("model_info")
+        row["model_info"] = ev.get("model_info") or plan.model_infos.get(plan.labels[i])
         rows.append(row)
     return rows
 
@@ -55,12 +54,14 @@ def build_rows(plan: BenchPlan, store: Store, evaluated: dict[str, dict], labels
 def header(plan: BenchPlan, rows: Sequence[dict], protocol: str) -> str:
     env = next((r["env"] for r in rows if r.get("env")), None)
     steps = sorted({steps_label(r["steps"]) for r in rows}, key=lambda s: (s == "native", s.zfill(8)))
-    sha = (plan.model_info or {}).get("checkpoint_sha256")
-    model = plan.model.label + (f" (checkpoint {sha[:12]})" if sha else "")
+    models = []
+    for lab in plan.labels:
+        sha = (plan.model_infos.get(lab) or {}).get("checkpoint_sha256")
+        models.append(lab + (f" (checkpoint {str(sha)[:12]})" if sha else ""))
     seeds = len(plan.seeds)
-    return (f"{plan.dataset.upper()}, model {model}: {plan.n_samples} molecules x {seeds} "
-            f"seed{'s' if seeds != 1 else ''} per row, {', '.join(steps)} steps, "
-            f"{protocol} protocol, {hardware_label(env)}")
+    return (f"{plan.dataset.upper()}, model{'s' if len(models) > 1 else ''} {', '.join(models)}: "
+            f"{plan.n_samples} molecules x {seeds} seed{'s' if seeds != 1 else ''} per row, "
+            f"{', '.join(steps)} steps, {protocol} protocol, {hardware_label(env)}")
 
 
 def _pct(row: dict, key: str, with_std: bool) -> str:
@@ -111,12 +112,12 @@ def to_csv(rows: Sequence[dict]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["model", "sampler", "label", "params", "steps", "seeds", "n", "complete", *CSV_METRICS,
-                "dataset", "protocol", "stomax_version", "cell_key"])
+                "dataset", "protocol", "stomax_version", "row_key"])
     for r in rows:
         w.writerow([r["model"], r["sampler"], r["label"], canonical_json(r["params"]), steps_label(r["steps"]),
                     " ".join(map(str, r["seeds"])), r["n"], r["complete"],
                     *[("" if r.get(k) is None else r[k]) for k in CSV_METRICS],
-                    r.get("dataset"), r.get("protocol"), r.get("stomax_version"), r["cell_key"]])
+                    r.get("dataset"), r.get("protocol"), r.get("stomax_version"), r["row_key"]])
     return buf.getvalue()
 
 

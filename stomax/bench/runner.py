@@ -9,7 +9,7 @@ from .evaluation import data_row as evaluation_data_row
 from .evaluation import evaluate_cell
 from .executors import EXECUTORS, import_ray, run_local, run_ray
 from .grid import BenchConfigError, expand, parse_param, parse_samplers, parse_seeds, parse_steps
-from .plan import DEFAULT_SHARD_SIZE, BenchPlan, parse_model, plan_from_record
+from .plan import DEFAULT_SHARD_SIZE, BenchPlan, parse_model, plan_from_record, unique_labels
 from .plots import draw_interpolation
 from .report import build_rows, header, write_reports
 from .store import BenchStoreError, Store
@@ -32,7 +32,22 @@ def _reference(novelty: bool, dataset: str):
     return train_smiles(), "qm9-train"
 
 
-def run_bench(*, model: str = "embedded", checkout: str | None = None,
+def checkout_for(model: str, checkout) -> str | None:
+    """``--checkout DIR`` (every upstream model) or ``--checkout NAME=DIR`` (repeatable)."""
+    if not checkout:
+        return None
+    items = [checkout] if isinstance(checkout, str) else list(checkout)
+    name = model.partition(":")[0].strip().lower()
+    plain = [c for c in items if "=" not in c]
+    named = dict(c.split("=", 1) for c in items if "=" in c)
+    if name in named:
+        return named[name]
+    if name == "embedded":
+        return None
+    return plain[-1] if plain else None
+
+
+def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequence[str] | None = None,
               samplers: str | Sequence[str] = DEFAULT_SAMPLERS, params: Sequence[str] = (),
               steps: str | Sequence = DEFAULT_STEPS, n_samples: int = DEFAULT_N_SAMPLES,
               seeds: str | Sequence[int] = "0", batch_size: int = DEFAULT_BATCH_SIZE,
@@ -54,56 +69,70 @@ def run_bench(*, model: str = "embedded", checkout: str | None = None,
     set_threads(threads, device)
     cells = expand(parse_samplers(samplers), [parse_param(p) for p in params], parse_steps(steps))
     seed_list = parse_seeds(seeds)
-    mspec = parse_model(model, checkout)
+    specs = [parse_model(m, checkout_for(m, checkout)) for m in ([model] if isinstance(model, str) else model)]
+    if not specs:
+        raise BenchConfigError("no --model")
 
     from ..plugins import get_adapter
-
-    adapter = get_adapter(mspec.adapter)
-    # the driver loads the model once: to describe it (checkpoint hash, commit) and, locally, to sample
-    model_obj = adapter.load_model(mspec.path, mspec.checkout, "cpu" if executor == "ray" else device)
     from .grid import canonical
 
-    info = canonical(adapter.describe_model(model_obj) or {})
-    dataset = dataset or info.get("dataset") or "qm9"
+    # the driver loads every model once: to describe it (checkpoint hash, upstream commit) and,
+    # with the local executor, to sample
+    adapters, loaded, infos = [], [], {}
+    labels = unique_labels(specs)
+    for spec, lab in zip(specs, labels):
+        adapter = get_adapter(spec.adapter)
+        obj = adapter.load_model(spec.path, spec.checkout, "cpu" if executor == "ray" else device)
+        adapters.append(adapter)
+        loaded.append(obj)
+        infos[lab] = canonical(adapter.describe_model(obj) or {})
+    datasets = {infos[lab].get("dataset") or "qm9" for lab in labels}
+    if dataset is None:
+        if len(datasets) > 1:
+            raise BenchConfigError(f"the models are trained on different datasets ({', '.join(sorted(datasets))}); "
+                                   "bench them in separate runs")
+        dataset = datasets.pop()
 
     out_dir = Path(out) if out is not None else None
     existing = Store(out_dir).read_run() if out_dir is not None else None
     if shard_size is None:
         shard_size = int(existing["config"]["shard_size"]) if existing else DEFAULT_SHARD_SIZE
-    plan = BenchPlan(model=mspec, cells=cells, seeds=seed_list, n_samples=int(n_samples),
-                     dataset=dataset, shard_size=int(shard_size), model_info=info)
+    plan = BenchPlan(models=specs, cells=cells, seeds=seed_list, n_samples=int(n_samples),
+                     dataset=dataset, shard_size=int(shard_size), model_infos=infos)
     run_hash = plan.run_hash()
     if out_dir is None:
-        out_dir = Path("stomax-bench") / f"{mspec.adapter}-{run_hash[:10]}"
+        out_dir = Path("stomax-bench") / f"{'+'.join(dict.fromkeys(m.adapter for m in specs))}-{run_hash[:10]}"
     store = Store(out_dir)
     store.claim(plan.record(), run_hash)
     store.clean_temporaries()
 
-    labels = {c.key(): c.label() for c in cells}
-    todo, reused = [], 0
-    for c in cells:
-        for ref in plan.shards(c):
+    row_labels, todo, reused = {}, [[] for _ in specs], 0
+    for i, c, key in plan.rows():
+        row_labels[key] = (f"{plan.labels[i]} " if len(specs) > 1 else "") + c.label()
+        for ref in plan.shards_of_key(key):
             if store.is_done(ref, run_hash):
                 reused += 1
                 continue
-            todo.append({"ref": ref.as_dict(), "cell": {"sampler": c.sampler, "params": c.params, "steps": c.steps},
-                         "run_hash": run_hash, "model": mspec.as_dict(), "model_info": info,
-                         "out": str(store.root.resolve()), "batch_size": int(batch_size), "device": device,
-                         "threads": threads})
-    total = len(todo) + reused
-    echo(f"stomax bench: {len(cells)} cell(s) x {len(seed_list)} seed(s) x {n_samples} molecules "
-         f"-> {total} shard(s) in {store.root} ({reused} already done, {len(todo)} to sample; "
-         f"executor {executor})")
-    if todo:
+            todo[i].append({"ref": ref.as_dict(), "cell": {"sampler": c.sampler, "params": c.params, "steps": c.steps},
+                            "run_hash": run_hash, "model": specs[i].as_dict(), "model_info": infos[plan.labels[i]],
+                            "out": str(store.root.resolve()), "batch_size": int(batch_size),
+                            "device": device, "threads": threads})
+    n_todo = sum(map(len, todo))
+    echo(f"stomax bench: {len(specs)} model(s) x {len(cells)} cell(s) x {len(seed_list)} seed(s) x "
+         f"{n_samples} molecules -> {n_todo + reused} shard(s) in {store.root} ({reused} already done, "
+         f"{n_todo} to sample; executor {executor})")
+    if n_todo:
         if executor == "local":
-            run_local(todo, adapter, model_obj, progress=progress, labels=labels)
+            for adapter, obj, tasks in zip(adapters, loaded, todo):
+                if tasks:
+                    run_local(tasks, adapter, obj, progress=progress, labels=row_labels)
         else:
-            del model_obj
-            run_ray(todo, plugins=list(plugins), address=ray_address, num_cpus=ray_num_cpus,
-                    progress=progress)
+            del loaded
+            run_ray([t for tasks in todo for t in tasks], plugins=list(plugins), address=ray_address,
+                    num_cpus=ray_num_cpus, progress=progress)
     result = render_report(store.root, protocol=protocol, novelty=novelty, data_row=data_row,
                            progress=progress, echo=echo)
-    result.update(sampled=len(todo), reused=reused)
+    result.update(sampled=n_todo, reused=reused)
     return result
 
 
@@ -120,19 +149,18 @@ def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = Fal
                               "run `stomax bench --out DIR ...` first")
     plan = plan_from_record(record)
     run_hash = record["run_hash"]
-    labels = {c["key"]: c["label"] for c in record["cells"]}
+    labels = {r["key"]: r["label"] for r in record["rows"]}
     reference, ref_id = _reference(novelty, plan.dataset)
     from tqdm.auto import tqdm
 
     evaluated = {}
-    for cell in tqdm(plan.cells, desc="scoring", unit="cell", disable=not progress, dynamic_ncols=True):
-        key = cell.key()
+    for _, _, key in tqdm(plan.rows(), desc="scoring", unit="row", disable=not progress, dynamic_ncols=True):
         evaluated[key] = evaluate_cell(store, plan.shards_of_key(key), dataset=plan.dataset,
                                        protocol=protocol, reference_smiles=reference, reference_id=ref_id,
                                        run_hash=run_hash)
-    rows = build_rows(plan, store, evaluated, labels, run_hash)
+    rows = build_rows(plan, evaluated, labels, run_hash)
     title = header(plan, rows, protocol)
-    figures = draw_interpolation(rows, store.root, title=f"{plan.dataset.upper()}, {plan.model.label}")
+    figures = draw_interpolation(rows, store.root, title=plan.dataset.upper())
     data = (evaluation_data_row(store, plan.dataset, plan.n_samples * len(plan.seeds), protocol=protocol)
             if data_row else None)
     rep = write_reports(store, plan, rows, run_hash=run_hash, protocol=protocol, figures=figures,
