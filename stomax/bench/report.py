@@ -83,6 +83,9 @@ def markdown(rows: Sequence[dict], title: str, data: dict | None = None) -> str:
         + [c for c, _ in TABLE_COLUMNS] + ["n"]
     lines = [f"**{title}**", "", "| " + " | ".join(cols) + " |",
              "|" + "|".join(["---"] * (len(cols) - len(TABLE_COLUMNS) - 1) + ["---:"] * (len(TABLE_COLUMNS) + 1)) + "|"]
+    models = list(dict.fromkeys(r["model"] for r in rows))
+    steps_order = list(dict.fromkeys(r["steps"] for r in rows))
+    rows = sorted(rows, key=lambda r: (models.index(r["model"]), steps_order.index(r["steps"])))  # stable
     partial = False
     if data is not None:
         lead = (["Data"] if many_models else []) + (["–"] if many_models else ["Data"]) \
