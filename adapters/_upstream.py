@@ -236,7 +236,7 @@ def tiny_args(flavour: str = "edm", dataset: str = "qm9", *, nf: int = 32, n_lay
     if flavour == "unigem":
         a.update(model="DGAP", property_pred=1, atom_type_pred=1, branch_layers_num=1,
                  target_property="lumo", sep_noisy_node=1, use_prop_pred=1, prediction_threshold_t=10,
-                 freeze_gradient=False, bfn_schedule=0, bfn_str=0, optimal_sampling=0)
+                 freeze_gradient=False, bfn_schedule=0, bfn_str=0, optimal_sampling=0, finetune=False)
     a.update(overrides)
     return argparse.Namespace(**a)
 
