@@ -11,7 +11,6 @@ several ``--param`` make a product.  A parameter applies only to the samplers th
 from __future__ import annotations
 
 import hashlib
-import itertools
 import json
 import math
 import re

@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+
 from .grid import BenchConfigError, Cell, canonical, config_hash
 from .store import ShardRef
 

@@ -8,7 +8,7 @@ from typing import Sequence
 
 from .grid import canonical_json
 from .plan import BenchPlan, steps_label
-from .store import Store, utcnow, write_json_atomic, write_text_atomic  # noqa: F401
+from .store import Store, utcnow, write_json_atomic, write_text_atomic
 
 #: (column title, metric key) of the paper-style table
 TABLE_COLUMNS = (("Atom stab. (%)", "atom_stability"), ("Mol stab. (%)", "mol_stability"),
