@@ -12,7 +12,6 @@ Parsed arrays are cached under ``$STOMAX_CACHE`` (default ``~/.cache/stomax``).
 """
 from __future__ import annotations
 
-import ast
 import csv
 import hashlib
 import importlib.util
@@ -133,7 +132,7 @@ def _parse_csvs() -> dict[str, np.ndarray]:
             for row in reader:
                 if not row:
                     continue
-                elements = ast.literal_eval(row[ie])
+                elements = [e.strip().strip("'\"") for e in row[ie].strip()[1:-1].split(",")]
                 xyz = _parse_float_list(row[ix]).reshape(-1, 3)
                 if len(elements) != len(xyz):
                     raise ValueError(f"qm9pack row {row[ii]}: {len(elements)} elements vs {len(xyz)} positions")
