@@ -41,3 +41,15 @@ def test_row_command_prints_table():
     r = CliRunner().invoke(data_group, ["row", "--split", "test"])
     assert r.exit_code == 0, r.output
     assert "EDM code test" in r.output and "match to 0.01: yes" in r.output
+
+
+@pytest.mark.slow
+def test_train_smiles_is_edms_reference_form():
+    """train_smiles(): whole-molecule SMILES of every training molecule RDKit
+    sanitises -- the list EDM pickles as qm9/temp/qm9_smiles.pickle."""
+    from stomax.data.qm9 import train_smiles
+
+    smi = train_smiles()  # cached by the train Data-row evaluation above
+    assert len(smi) == 97_667
+    assert all(isinstance(s, str) and s for s in smi[:1000])
+    assert "[H]C([H])([H])[H]" in smi  # methane, GDB 1
