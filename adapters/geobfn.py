@@ -68,8 +68,25 @@ CPU and dependencies (the upstream files stay untouched)
   (``stomax patch/run`` activate it as soon as ``bfn_base`` is imported) ``__init__`` runs with
   ``device="cpu"`` and that ``linspace`` on the CPU; :func:`build_model` does the same.
 * ``torch.load`` (GeoBFN's ``RecoverCallback`` calls ``torch.load(ckpt_path)`` on Lightning
-  checkpoints, which pickle the config): in a patched process it defaults to
-  ``weights_only=False`` (trusted checkpoints only) and, without CUDA, ``map_location="cpu"``.
+  checkpoints, which pickle the config, and its ``QM9`` dataset loads pickled ``Data``): in a
+  patched process it defaults to ``weights_only=False`` (trusted files only) and, without CUDA,
+  ``map_location="cpu"``.
+* ``geobfn_train.py --test`` ends in ``core/evaluation/visualization.py``, which uses
+  ``Axes3D.w_xaxis`` (removed in matplotlib 3.8): aliased to ``xaxis`` when missing.
+* When these run: ``stomax run --repo geobfn`` loads this plugin before GeoBFN's ``bfn_base``
+  is imported and runs :meth:`GeoBFNAdapter.prepare_runtime` then, so a missing
+  ``torch_scatter`` is stood in.  ``stomax patch`` appends its hook line at the end of
+  ``bfn_base.py``, after ``from torch_scatter import scatter_mean``: on a machine without
+  torch_scatter use ``stomax run`` (or install torch_scatter).  The ``cuda`` devices and
+  ``torch.load`` are handled in both modes (they are used after the import).
+
+Running GeoBFN's own evaluation on CPU (random-weight or trained checkpoint; from a directory
+holding ``dataset/qm9/{train,valid,test}.npz`` -- e.g. ``stomax data qm9 --out dataset/qm9`` --
+and ``logs/${LOGNAME}_geobfn/<exp>/checkpoints/last.ckpt``)::
+
+    stomax run --repo geobfn --sampler stomax -- \
+        python GEOBFN/geobfn_train.py --config_file GEOBFN/configs/bfn4molgen.yaml \
+        --test --no_wandb --exp_name <exp> --sample_steps 50 --eval_data_num 1000
 """
 from __future__ import annotations
 
