@@ -104,7 +104,7 @@ def score_one(symbols, bonds, protocol="edm", formal_charges=None):
         nfrag = len(Chem.GetMolFrags(mol))
         if protocol == "revisited":
             if nfrag != 1:
-                return False, None, full, nfrag, f"{nfrag} fragments (revisited protocol needs one)", rev
+                return False, None, full, nfrag, f"disconnected: {nfrag} fragments (the revisited protocol needs one)", rev
             return True, full, full, 1, None, rev
         if nfrag <= 1:
             # The largest fragment is the molecule itself; re-sanitising the
