@@ -291,7 +291,10 @@ def install_torch_scatter_standin() -> bool:
             return False
     except Exception:  # noqa: BLE001 - a broken real install is replaced by the stand-in
         sys.modules.pop("torch_scatter", None)
+    import importlib.machinery
+
     mod = types.ModuleType("torch_scatter")
+    mod.__spec__ = importlib.machinery.ModuleSpec("torch_scatter", None)
     mod.__doc__ = "stomax pure-torch stand-in for torch_scatter (sampling only; install the real package)"
     mod.__stomax_standin__ = True
     mod.scatter = _scatter

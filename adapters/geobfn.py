@@ -238,7 +238,10 @@ _construct = build_model
 # ------------------------------------------------------------------ importing upstream
 
 def _standin_module(name: str, doc: str, **attrs) -> types.ModuleType:
+    import importlib.machinery
+
     mod = types.ModuleType(name)
+    mod.__spec__ = importlib.machinery.ModuleSpec(name, None)
     mod.__doc__ = doc
     mod.__stomax_standin__ = True
     for k, v in attrs.items():
@@ -256,27 +259,30 @@ def _missing(name: str) -> bool:
 
 
 def install_import_standins() -> list[str]:
-    """Import-only stand-ins for what ``bfn_base`` imports but sampling never uses, only where
-    the real package is missing.  Returns the names stood in for."""
+    """Stand-ins for what ``bfn_base`` imports, only where the real package is missing:
+    ``torch_scatter`` (functional, :func:`_bfn_common.install_torch_scatter_standin`),
+    ``torch_geometric`` (import-only, the shared stubs of :mod:`stomax_adapters._upstream`),
+    ``torchdiffeq`` and ``absl`` (import-only; ``absl.logging`` is Python's logging).
+    Returns the names stood in for."""
     import logging
 
     done = []
     if bfn.install_torch_scatter_standin():
         done.append("torch_scatter")
+    if _missing("torch_geometric"):
+        from . import _upstream
+
+        done.extend(n for n in _upstream.install_stubs() if n == "torch_geometric")
     if _missing("torchdiffeq"):
         def odeint(*a, **k):
             raise AdapterError("torchdiffeq is a stomax import-only stand-in; pip install torchdiffeq")
         sys.modules["torchdiffeq"] = _standin_module("torchdiffeq", "stomax import-only stand-in", odeint=odeint)
         done.append("torchdiffeq")
     if _missing("absl"):
-        absl = _standin_module("absl", "stomax import-only stand-in")
-        absl.logging = logging.getLogger("absl")
+        absl = _standin_module("absl", "stomax import-only stand-in", logging=logging.getLogger("absl"))
         sys.modules["absl"] = absl
         sys.modules["absl.logging"] = absl.logging
         done.append("absl")
-    if _missing("torch_geometric"):
-        sys.modules["torch_geometric"] = _standin_module("torch_geometric", "stomax import-only stand-in")
-        done.append("torch_geometric")
     return done
 
 

@@ -290,3 +290,32 @@ def test_verify_checkout_rejects_non_checkout(tmp_path):
     with pytest.raises(PatchError):
         geobfn.ADAPTER.verify_checkout(tmp_path)
     warnings.simplefilter("default")
+
+
+def test_import_failure_is_one_clear_error(tmp_path, monkeypatch):
+    """A checkout whose bfn_base cannot be imported gives an AdapterError naming what to
+    install, not a deep traceback."""
+    from stomax.errors import AdapterError
+
+    root = tmp_path / "GeoBFN"
+    (root / "core" / "model" / "bfn").mkdir(parents=True)
+    (root / "configs").mkdir()
+    (root / "geobfn_train.py").write_text("")
+    (root / "configs" / "bfn4molgen.yaml").write_text("")
+    src = "import torch_cluster_that_does_not_exist\n" + "\n".join(geobfn.ADAPTER.patch_markers) + "\n"
+    (root / "core" / "model" / "bfn" / "bfn_base.py").write_text(src)
+    before = set(sys.modules)  # stand-ins this test installs are removed afterwards
+    saved = {k: v for k, v in sys.modules.items() if k.split(".", 1)[0] == "core"}
+    for k in saved:
+        del sys.modules[k]
+    monkeypatch.setattr(sys, "path", list(sys.path))
+    try:
+        with pytest.raises(AdapterError, match="cannot import GeoBFN.*pip install"):
+            geobfn.import_bfn_base(root)
+    finally:
+        for k in [k for k in sys.modules if k.split(".", 1)[0] == "core"]:
+            del sys.modules[k]
+        sys.modules.update(saved)
+        for k in set(sys.modules) - before:  # drop stand-ins this test installed
+            if getattr(sys.modules[k], "__stomax_standin__", False) or getattr(sys.modules[k], "__stomax_stub__", False):
+                del sys.modules[k]
