@@ -66,6 +66,22 @@ def import_checkout(checkout, modules: Iterable[str]) -> list[types.ModuleType]:
     return [importlib.import_module(m) for m in modules]
 
 
+def forget_checkout(checkout) -> None:
+    """Undo :func:`import_checkout`: drop the checkout's modules from ``sys.modules`` and its
+    root from ``sys.path`` (objects already built keep working).  Tests call it on teardown so
+    a later ``import qm9`` does not silently get this checkout's module."""
+    root = Path(checkout).expanduser().resolve()
+    for name in list(sys.modules):
+        if name.split(".", 1)[0] in CHECKOUT_TOPLEVEL:
+            mod = sys.modules[name]
+            if mod is not None and _belongs_to(mod, root):
+                del sys.modules[name]
+    s = str(root)
+    while s in sys.path:
+        sys.path.remove(s)
+    importlib.invalidate_caches()
+
+
 # ------------------------------------------------------------------------------ stubs
 
 def _missing(name: str) -> bool:

@@ -99,7 +99,8 @@ def checkout(tmp_path_factory):
     args = _upstream.tiny_args("edm", timesteps=40, batch_size=8)
     model, _, _ = _upstream.build_model(root, args, seed=0)
     _upstream.save_model_dir(model, args, model_dir)
-    return root, model_dir
+    yield root, model_dir
+    _upstream.forget_checkout(root)
 
 
 def _env():

@@ -70,7 +70,8 @@ def edm(request):
 
     root = upstream_repo("edm")
     model, nodes_dist, info = _upstream.build_model(root, _upstream.tiny_args("edm", timesteps=1000))
-    return root, model, nodes_dist, info
+    yield root, model, nodes_dist, info
+    _upstream.forget_checkout(root)  # later tests importing `qm9` must not get this copy by accident
 
 
 def rel(a, b):

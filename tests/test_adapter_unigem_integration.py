@@ -37,7 +37,8 @@ def unigem():
 
     root = upstream_repo("unigem")
     model, nodes_dist, info = _upstream.build_model(root, _upstream.tiny_args("unigem"), flavour="unigem")
-    return root, model
+    yield root, model
+    _upstream.forget_checkout(root)  # EDM and UniGEM share top-level names (qm9, egnn, ...)
 
 
 SAMPLERS = {
