@@ -319,3 +319,20 @@ def test_import_failure_is_one_clear_error(tmp_path, monkeypatch):
         for k in set(sys.modules) - before:  # drop stand-ins this test installed
             if getattr(sys.modules[k], "__stomax_standin__", False) or getattr(sys.modules[k], "__stomax_stub__", False):
                 del sys.modules[k]
+
+
+def test_predict_eps_and_schedule_hooks():
+    from stomax.plugins import get_plugin_manager
+
+    hook = get_plugin_manager().hook
+    m = _FakeBFN()
+    assert hook.schedule(model=m, t=0.4) == pytest.approx(bfn.bfn_schedule(0.4, 0.001))
+    torch.manual_seed(0)
+    seg = torch.tensor([0] * 4 + [1] * 6)
+    x_t = m.zero_center_of_mass(torch.randn(10, 3), seg) * 0.3
+    ctx = {"edge_index": None, "segment_ids": seg}
+    eps = hook.predict_eps(model=m, x_t=x_t, t=0.4, context=ctx)
+    x0 = ctx["x0_hat"][0]
+    mu, sig = bfn.bfn_schedule(0.4, 0.001)
+    assert torch.allclose(mu * x0 + sig * eps, x_t, atol=1e-5)
+    assert geobfn.schedule(model=object(), t=0.4) is None and geobfn.predict_eps(object(), x_t, 0.4, {}) is None
