@@ -285,3 +285,21 @@ def test_verify_checkout_tells_the_forks_apart(tmp_path, fake):
         edm_mod.ADAPTER.verify_checkout(u)
     with pytest.raises(PatchError):
         unigem_mod.ADAPTER.verify_checkout(e)
+
+
+def test_use_by_adapter_name_patches_the_imported_class(fake):
+    model = fake.EnVariationalDiffusion()
+    with stomax.use("edm", "stomax") as active:
+        cls = edm_mod.ADAPTER.default_target()
+        assert edm_mod.ADAPTER.claims(cls) and active.adapter.name == "edm"
+        assert getattr(cls.sample_p_zs_given_zt, "__stomax_patch__", False)
+    assert not getattr(type(model).sample_p_zs_given_zt, "__stomax_patch__", False)
+    uni = types.ModuleType("stomax_fake_unigem.equivariant_diffusion.en_diffusion")
+    uni.EnVariationalDiffusion = fake.Fork  # UniGEM's module: same module and class names
+    sys.modules[uni.__name__] = uni
+    try:
+        with stomax.use("unigem", "stomax", var="unigem_accurate"):
+            assert getattr(fake.Fork.sample_p_zs_given_zt, "__stomax_patch__", False)
+            assert not getattr(vars(fake.EnVariationalDiffusion)["sample_p_zs_given_zt"], "__stomax_patch__", False)
+    finally:
+        del sys.modules[uni.__name__]
