@@ -396,8 +396,15 @@ def predict_eps(model, x_t, t, context):
     ``context`` (conditioning, optional)."""
     if not ADAPTER.claims(model):
         return None
-    return ADAPTER.network_eps(model, x_t, t, context.get("node_mask"), context.get("edge_mask"),
-                               context.get("context"))
+    return ADAPTER.network_eps(model, x_t, _batch_time(t, x_t), context.get("node_mask"),
+                               context.get("edge_mask"), context.get("context"))
+
+
+def _batch_time(t, x_t) -> torch.Tensor:
+    """Model time ``t`` (float or tensor) as the (B, 1) tensor EDM's network takes."""
+    if not isinstance(t, torch.Tensor) or t.numel() == 1:
+        return torch.full((x_t.size(0), 1), float(t), dtype=x_t.dtype, device=x_t.device)
+    return t.reshape(x_t.size(0), 1)
 
 
 @hookimpl

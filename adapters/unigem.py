@@ -33,7 +33,7 @@ from stomax.errors import PatchError
 from stomax.hookspecs import hookimpl
 
 from . import _upstream
-from .edm import N_DIMS, EDMAdapter
+from .edm import N_DIMS, EDMAdapter, _batch_time
 
 
 class UniGEMAdapter(EDMAdapter):
@@ -183,8 +183,8 @@ def predict_eps(model, x_t, t, context):
     """UniGEM's network (``phi``, first element when it returns a tuple)."""
     if not ADAPTER.claims(model):
         return None
-    return ADAPTER.network_eps(model, x_t, t, context.get("node_mask"), context.get("edge_mask"),
-                               context.get("context"))
+    return ADAPTER.network_eps(model, x_t, _batch_time(t, x_t), context.get("node_mask"),
+                               context.get("edge_mask"), context.get("context"))
 
 
 @hookimpl

@@ -248,3 +248,21 @@ def test_n_steps_500_equals_edms_own_strided_sampler(edm):
     d = (x0 - x1).abs().max().item()
     print(f"EDM default n_steps=500 vs EDM with T=500, tamed: max |diff| {d:.2e}")
     assert d < 1e-4 and torch.equal(h0["categorical"], h1["categorical"])
+
+
+def test_hooks_drive_the_generic_loop(edm):
+    """``predict_eps`` / ``schedule`` hooks: stomax's own loop (``core.sample_loop``) runs on
+    EDM's network and schedule, on the 1/T lattice."""
+    from stomax.core import sample_loop
+    from stomax.noise import GlobalNoise
+
+    _, model, _, _ = edm
+    nm, em = batch()
+    torch.manual_seed(0)
+    x_T = model.sample_combined_position_feature_noise(3, 6, nm)
+    grid = [t / 1000 for t in stomax.grid.lattice_grid(1000, 10)]
+    x = sample_loop(model, x_T, grid, stomax.sampler("stomax"), GlobalNoise(), node_mask=nm,
+                    context={"edge_mask": em, "context": None})
+    assert x.shape == x_T.shape and torch.isfinite(x).all()
+    mu, sigma = stomax.plugins.get_plugin_manager().hook.schedule(model=model, t=0.5)
+    assert abs(mu.item() ** 2 + sigma.item() ** 2 - 1) < 1e-5
