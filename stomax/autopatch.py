@@ -14,6 +14,24 @@ import sys
 from pathlib import Path
 
 _ACTIVE: list = []  # entered use() contexts, kept alive for the life of the process
+_PREPARED: set = set()  # adapters whose prepare_runtime has run in this process
+
+
+def _prepare(adapter) -> None:
+    if adapter.name not in _PREPARED:
+        _PREPARED.add(adapter.name)
+        adapter.prepare_runtime()
+
+
+def prepare(module_file: str | None) -> None:
+    """First line of a patched module: run the adapter's ``prepare_runtime`` before the
+    module's own imports (CPU workarounds, import stand-ins)."""
+    config = _find_config(module_file)
+    if config is None:
+        return
+    from .plugins import get_adapter
+
+    _prepare(get_adapter(config["repo"]))
 
 
 def _find_config(module_file: str | None) -> dict | None:
@@ -42,7 +60,7 @@ def activate(module_globals: dict) -> None:
     from .plugins import get_adapter
 
     adapter = get_adapter(config["repo"])
-    adapter.prepare_runtime()
+    _prepare(adapter)
     cls = module_globals.get(adapter.patch_class)
     if cls is None:
         raise RuntimeError(f"stomax: {module_globals.get('__name__')} defines no {adapter.patch_class}")
@@ -88,6 +106,7 @@ def install_import_hook() -> None:
     from .plugins import get_adapter
 
     adapter = get_adapter(config["repo"])
+    _prepare(adapter)  # before anything imports the upstream code
     sys.meta_path.insert(0, _PatchOnImport(adapter.module))
 
 

@@ -36,6 +36,8 @@ ENV_CONFIG = "STOMAX_PATCH"
 BEGIN = "# >>> stomax patch >>> (remove with `stomax unpatch`; do not edit)"
 END = "# <<< stomax patch <<<"
 HOOK_LINE = "import stomax.autopatch as _stomax_autopatch; _stomax_autopatch.activate(globals())"
+#: runs the adapter's ``prepare_runtime`` (CPU workarounds, stand-ins) before the module's imports
+PREPARE_LINE = "import stomax.autopatch as _stomax_autopatch; _stomax_autopatch.prepare(__file__)  # stomax patch"
 
 
 def _sha256(data: bytes) -> str:
@@ -69,9 +71,33 @@ def make_config(repo: str, sampler: str, params: dict[str, Any]) -> dict[str, An
             "label": s.label(), "stomax_version": __version__}
 
 
+def _first_statement_line(source: bytes) -> int:
+    """0-based line index of the first statement after the docstring and ``__future__`` imports."""
+    import ast
+
+    try:
+        tree = ast.parse(source)
+    except SyntaxError as exc:
+        raise PatchError(f"cannot parse the file to patch: {exc}") from None
+    for node in tree.body:
+        is_doc = isinstance(node, ast.Expr) and isinstance(getattr(node, "value", None), ast.Constant) \
+            and isinstance(node.value.value, str) and node is tree.body[0]
+        is_future = isinstance(node, ast.ImportFrom) and node.module == "__future__"
+        if not (is_doc or is_future):
+            return node.lineno - 1 if not getattr(node, "decorator_list", None) else node.decorator_list[0].lineno - 1
+    return len(source.splitlines())
+
+
 def patched_source(original: bytes) -> bytes:
-    sep = b"" if original.endswith(b"\n") or not original else b"\n"
-    return original + sep + f"\n{BEGIN}\n{HOOK_LINE}\n{END}\n".encode()
+    """The original bytes with the prepare line before the first statement and the activate
+    block at the end; :func:`unpatch` restores the original from the backup, not by editing."""
+    lines = original.splitlines(keepends=True)
+    at = _first_statement_line(original)
+    newline = b"\r\n" if lines and lines[0].endswith(b"\r\n") else b"\n"
+    lines.insert(at, PREPARE_LINE.encode() + newline)
+    body = b"".join(lines)
+    sep = b"" if body.endswith(b"\n") or not body else b"\n"
+    return body + sep + f"\n{BEGIN}\n{HOOK_LINE}\n{END}\n".encode()
 
 
 @dataclass

@@ -32,6 +32,11 @@ class FakeAdapter(Adapter):
         cls = target if isinstance(target, type) else type(target)
         return cls.__name__ == "FakeDiffusion"
 
+    def prepare_runtime(self):
+        import sys
+
+        sys.stderr.write("fake prepare_runtime\n")
+
     def patch_points(self, target):
         def build(native, active):
             def step_method(self, x):
