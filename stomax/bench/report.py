@@ -23,7 +23,8 @@ def hardware_label(env: dict | None) -> str:
     if env.get("gpu"):
         return f"GPU {env['gpu']}"
     cpu = env.get("cpu") or env.get("machine") or "CPU"
-    return f"CPU {cpu} ({env.get('torch_threads')} torch threads, {env.get('cpu_count')} cores)"
+    th, cores = env.get("torch_threads"), env.get("cpu_count")
+    return f"CPU {cpu} ({th} torch thread{'s' if th != 1 else ''}, {cores} cores)"
 
 
 def build_rows(plan: BenchPlan, evaluated: dict[str, dict], labels: dict[str, str],
@@ -104,6 +105,10 @@ def markdown(rows: Sequence[dict], title: str, data: dict | None = None) -> str:
         lines.append("| " + " | ".join(cells) + " |")
     if partial:
         lines += ["", "\\* incomplete: only the finished shards are scored; rerun the same command to resume."]
+    secs = sum(r.get("sampling_seconds") or 0.0 for r in rows)
+    if secs:
+        lines += ["", f"Sampling time: {secs:.0f} s in total over {sum(r['n'] for r in rows)} molecules "
+                      "(sum over shards; scoring not included)."]
     if data is not None:
         lines += ["", f"Data: {data['source']}, scored the same way."]
     if with_std:
