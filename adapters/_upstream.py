@@ -33,7 +33,10 @@ STUBBED = ("torch_scatter", "torch_sparse", "torch_cluster", "torch_geometric", 
 def _module_root(mod) -> Path | None:
     f = getattr(mod, "__file__", None)
     if not f:
-        paths = list(getattr(mod, "__path__", []) or [])
+        try:  # a namespace package recomputes its path through its parent, which may be gone
+            paths = list(getattr(mod, "__path__", []) or [])
+        except (KeyError, AttributeError):
+            paths = []
         f = paths[0] if paths else None
     return Path(f).resolve() if f else None
 
@@ -55,7 +58,7 @@ def import_checkout(checkout, modules: Iterable[str]) -> list[types.ModuleType]:
     for name in list(sys.modules):
         top = name.split(".", 1)[0]
         if top in CHECKOUT_TOPLEVEL:
-            mod = sys.modules[name]
+            mod = sys.modules.get(name)
             if mod is not None and not _belongs_to(mod, root):
                 del sys.modules[name]
     importlib.invalidate_caches()

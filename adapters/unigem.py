@@ -51,6 +51,13 @@ class UniGEMAdapter(EDMAdapter):
     checkout_markers = ("equivariant_diffusion/en_diffusion.py", "egnn/models.py", "qm9/models.py",
                         "qm9/sampling.py", "configs/datasets_config.py", "eval_analyze.py")
 
+    @property
+    def options(self) -> dict:
+        """EDM's ``n_steps`` plus the BFN-variant options (``first_step``, ``bfn_flavour``, ...)."""
+        from . import unigem_bfn
+
+        return {**EDMAdapter.options, **unigem_bfn.OPTIONS}
+
     def claims(self, target) -> bool:
         cls = target if isinstance(target, type) else type(target)
         return super(EDMAdapter, self).claims(target) and self._is_fork(cls)
