@@ -436,3 +436,11 @@ def test_checkout_option_forms():
     assert checkout_for("edm:/m", ["unigem=/u", "edm=/e"]) == "/e"
     assert checkout_for("geobfn:/m", ["unigem=/u"]) is None
     assert checkout_for("embedded", ["/repo"]) is None
+
+
+def test_a_second_bench_on_the_same_out_is_refused_while_one_runs(tmp_path):
+    out = tmp_path / "run"
+    with Store(out).lock():  # as if another `stomax bench --out run` were sampling
+        res = bench("--samplers", "stomax", "--n-samples", 4, "--out", out, ok=False)
+    assert res.exit_code != 0 and "another stomax bench" in res.output and str(os.getpid()) in res.output
+    bench("--samplers", "stomax", "--n-samples", 4, "--out", out)  # lock released: runs

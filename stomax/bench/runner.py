@@ -103,33 +103,34 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
     if out_dir is None:
         out_dir = Path("stomax-bench") / f"{'+'.join(dict.fromkeys(m.adapter for m in specs))}-{run_hash[:10]}"
     store = Store(out_dir)
-    store.claim(plan.record(), run_hash)
-    store.clean_temporaries()
+    with store.lock():
+        store.claim(plan.record(), run_hash)
+        store.clean_temporaries()
 
-    row_labels, todo, reused = {}, [[] for _ in specs], 0
-    for i, c, key in plan.rows():
-        row_labels[key] = (f"{plan.labels[i]} " if len(specs) > 1 else "") + c.label()
-        for ref in plan.shards_of_key(key):
-            if store.is_done(ref, run_hash):
-                reused += 1
-                continue
-            todo[i].append({"ref": ref.as_dict(), "cell": {"sampler": c.sampler, "params": c.params, "steps": c.steps},
-                            "run_hash": run_hash, "model": specs[i].as_dict(), "model_info": infos[plan.labels[i]],
-                            "out": str(store.root.resolve()), "batch_size": int(batch_size),
-                            "device": device, "threads": threads})
-    n_todo = sum(map(len, todo))
-    echo(f"stomax bench: {len(specs)} model(s) x {len(cells)} cell(s) x {len(seed_list)} seed(s) x "
-         f"{n_samples} molecules -> {n_todo + reused} shard(s) in {store.root} ({reused} already done, "
-         f"{n_todo} to sample; executor {executor})")
-    if n_todo:
-        if executor == "local":
-            for adapter, obj, tasks in zip(adapters, loaded, todo):
-                if tasks:
-                    run_local(tasks, adapter, obj, progress=progress, labels=row_labels)
-        else:
-            del loaded
-            run_ray([t for tasks in todo for t in tasks], plugins=list(plugins), address=ray_address,
-                    num_cpus=ray_num_cpus, progress=progress)
+        row_labels, todo, reused = {}, [[] for _ in specs], 0
+        for i, c, key in plan.rows():
+            row_labels[key] = (f"{plan.labels[i]} " if len(specs) > 1 else "") + c.label()
+            for ref in plan.shards_of_key(key):
+                if store.is_done(ref, run_hash):
+                    reused += 1
+                    continue
+                todo[i].append({"ref": ref.as_dict(), "cell": {"sampler": c.sampler, "params": c.params, "steps": c.steps},
+                                "run_hash": run_hash, "model": specs[i].as_dict(), "model_info": infos[plan.labels[i]],
+                                "out": str(store.root.resolve()), "batch_size": int(batch_size),
+                                "device": device, "threads": threads})
+        n_todo = sum(map(len, todo))
+        echo(f"stomax bench: {len(specs)} model(s) x {len(cells)} cell(s) x {len(seed_list)} seed(s) x "
+             f"{n_samples} molecules -> {n_todo + reused} shard(s) in {store.root} ({reused} already done, "
+             f"{n_todo} to sample; executor {executor})")
+        if n_todo:
+            if executor == "local":
+                for adapter, obj, tasks in zip(adapters, loaded, todo):
+                    if tasks:
+                        run_local(tasks, adapter, obj, progress=progress, labels=row_labels)
+            else:
+                del loaded
+                run_ray([t for tasks in todo for t in tasks], plugins=list(plugins), address=ray_address,
+                        num_cpus=ray_num_cpus, progress=progress)
     result = render_report(store.root, protocol=protocol, novelty=novelty, data_row=data_row,
                            progress=progress, echo=echo)
     result.update(sampled=n_todo, reused=reused)

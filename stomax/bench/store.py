@@ -178,6 +178,36 @@ class Store:
         write_json_atomic(self.run_file, record)
         return record
 
+    # ------------------------------------------------------------ exclusive use
+    @contextlib.contextmanager
+    def lock(self) -> Iterator[None]:
+        """Hold ``OUT/.lock`` (an advisory ``flock``) while sampling: a second ``stomax bench``
+        on the same ``--out`` is refused instead of sampling the same shards twice.  The kernel
+        drops the lock when the process dies, even by SIGKILL, so resuming always works."""
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - not POSIX: no lock
+            yield
+            return
+        self.root.mkdir(parents=True, exist_ok=True)
+        path = self.root / ".lock"
+        with open(path, "a+") as f:
+            try:
+                fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                f.seek(0)
+                holder = f.read().strip() or "unknown"
+                raise BenchStoreError(f"another stomax bench (pid {holder}) is running in {self.root}; "
+                                      "wait for it or use another --out") from None
+            f.seek(0)
+            f.truncate()
+            f.write(str(os.getpid()))
+            f.flush()
+            try:
+                yield
+            finally:
+                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
     # ------------------------------------------------------------ shards
     def shard_dir(self, cell_key: str) -> Path:
         return self.root / SHARD_DIR / cell_key
