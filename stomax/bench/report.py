@@ -80,10 +80,13 @@ def markdown(rows: Sequence[dict], title: str, data: dict | None = None) -> str:
     many_models = len({r["model"] for r in rows}) > 1
     many_steps = len({steps_label(r["steps"]) for r in rows}) > 1
     with_std = any(r.get("std") for r in rows)
+    metric_cols = list(TABLE_COLUMNS)
+    if any(r.get("novelty") is not None for r in rows):
+        metric_cols.append(("Novel (%)", "novelty"))
     cols = (["Model"] if many_models else []) + ["Sampler"] + (["Steps"] if many_steps else []) \
-        + [c for c, _ in TABLE_COLUMNS] + ["n"]
+        + [c for c, _ in metric_cols] + ["n"]
     lines = [f"**{title}**", "", "| " + " | ".join(cols) + " |",
-             "|" + "|".join(["---"] * (len(cols) - len(TABLE_COLUMNS) - 1) + ["---:"] * (len(TABLE_COLUMNS) + 1)) + "|"]
+             "|" + "|".join(["---"] * (len(cols) - len(metric_cols) - 1) + ["---:"] * (len(metric_cols) + 1)) + "|"]
     models = list(dict.fromkeys(r["model"] for r in rows))
     steps_order = list(dict.fromkeys(r["steps"] for r in rows))
     rows = sorted(rows, key=lambda r: (models.index(r["model"]), steps_order.index(r["steps"])))  # stable
@@ -91,12 +94,12 @@ def markdown(rows: Sequence[dict], title: str, data: dict | None = None) -> str:
     if data is not None:
         lead = (["Data"] if many_models else []) + (["–"] if many_models else ["Data"]) \
             + (["–"] if many_steps else [])
-        lines.append("| " + " | ".join(lead + [_pct(data, k, False) for _, k in TABLE_COLUMNS]
+        lines.append("| " + " | ".join(lead + [_pct(data, k, False) for _, k in metric_cols]
                                         + [str(data.get("n_molecules"))]) + " |")
     for r in rows:
         cells = ([r["model"]] if many_models else []) + [r["label"]] \
             + ([steps_label(r["steps"])] if many_steps else [])
-        cells += [_pct(r, k, with_std) for _, k in TABLE_COLUMNS]
+        cells += [_pct(r, k, with_std) for _, k in metric_cols]
         n = str(r["n"])
         if not r["complete"]:
             n += f"/{r['n_expected']}*"
