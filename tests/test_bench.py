@@ -444,3 +444,33 @@ def test_a_second_bench_on_the_same_out_is_refused_while_one_runs(tmp_path):
         res = bench("--samplers", "stomax", "--n-samples", 4, "--out", out, ok=False)
     assert res.exit_code != 0 and "another stomax bench" in res.output and str(os.getpid()) in res.output
     bench("--samplers", "stomax", "--n-samples", 4, "--out", out)  # lock released: runs
+
+
+# ------------------------------------------------------------ upstream model (integration)
+
+@pytest.mark.integration
+def test_bench_on_an_upstream_edm_model_dir(tmp_path):
+    """``stomax bench --model edm:DIR`` on a tiny random-weight EDM saved in EDM's own layout."""
+    from conftest import upstream_repo
+    from stomax_adapters import _upstream
+
+    root = upstream_repo("edm")
+    args = _upstream.tiny_args("edm", timesteps=20)
+    model, _, _ = _upstream.build_model(root, args, seed=3)
+    model_dir = _upstream.save_model_dir(model, args, tmp_path / "model")
+    try:
+        out = tmp_path / "out"
+        res = CliRunner().invoke(bench_command, [
+            "--model", f"edm:{model_dir}", "--checkout", str(root), "--samplers", "default,stomax",
+            "--n-samples", 4, "--steps", 5, "--shard-size", 2, "--batch-size", 2, "--no-progress",
+            "--no-data-row", "--out", str(out)])
+        assert res.exit_code == 0, res.output + repr(res.exception)
+    finally:
+        _upstream.forget_checkout(root)
+    rows = results(out)["rows"]
+    assert [r["label"] for r in rows] == ["default", "stomax"] and all(r["n"] == 4 for r in rows)
+    man = json.loads(next(out.glob("shards/*/s0_00000000_2.json")).read_text())
+    info = man["model_info"]
+    assert len(info["checkpoint_sha256"]) == 64 and info["dataset"] == "qm9"
+    assert info["upstream_commit"] is None or len(info["upstream_commit"]) == 40
+    assert man["model"]["checkout"] == str(root)
