@@ -110,7 +110,8 @@ def markdown(rows: Sequence[dict], title: str, data: dict | None = None) -> str:
         lines += ["", "\\* incomplete: only the finished shards are scored; rerun the same command to resume."]
     secs = sum(r.get("sampling_seconds") or 0.0 for r in rows)
     if secs:
-        lines += ["", f"Sampling time: {secs:.0f} s in total over {sum(r['n'] for r in rows)} molecules "
+        shown = f"{secs:.0f}" if secs >= 10 else f"{secs:.2f}"
+        lines += ["", f"Sampling time: {shown} s in total over {sum(r['n'] for r in rows)} molecules "
                       "(sum over shards; scoring not included)."]
     if data is not None:
         lines += ["", f"Data: {data['source']}, scored the same way."]
