@@ -82,8 +82,11 @@ def draw_interpolation(rows: Sequence[dict], out_dir: Path, title: str = "") -> 
             ax.grid(alpha=0.3)
         axs[0][0].set_ylabel("%")
         axs[0][-1].legend(loc="best", fontsize=8)
-        n = panels[0][2][0][1]["n"]
-        fig.suptitle((title + ", " if title else "") + f"{model}: {steps_label(steps)} steps, "
+        first = panels[0][2][0][1]
+        n = first["n"]
+        sha = (first.get("model_info") or {}).get("checkpoint_sha256")
+        who = model + (f" (checkpoint {str(sha)[:12]})" if sha else "")
+        fig.suptitle((title + ", " if title else "") + f"{who}: {steps_label(steps)} steps, "
                      f"{n} molecules per point", fontsize=10)
         fig.tight_layout()
         name = "interp" + (f"_{_slug(model)}" if many_models else "") \
