@@ -474,3 +474,11 @@ def test_bench_on_an_upstream_edm_model_dir(tmp_path):
     assert len(info["checkpoint_sha256"]) == 64 and info["dataset"] == "qm9"
     assert info["upstream_commit"] is None or len(info["upstream_commit"]) == 40
     assert man["model"]["checkout"] == str(root)
+
+
+def test_a_model_that_cannot_load_is_named_in_the_error(tmp_path):
+    bad = tmp_path / "broken.pt"
+    bad.write_bytes(b"")
+    res = CliRunner().invoke(bench_command, ["--model", f"embedded:{bad}", "--no-progress", "--out", str(tmp_path / "o")])
+    assert res.exit_code != 0 and "could not load the model" in res.output and "broken.pt" in res.output
+    assert not (tmp_path / "o").exists()

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable, Sequence
 
+from ..errors import StomaxError
 from .evaluation import data_row as evaluation_data_row
 from .evaluation import evaluate_cell
 from .executors import EXECUTORS, import_ray, run_local, run_ray
@@ -82,7 +83,13 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
     labels = unique_labels(specs)
     for spec, lab in zip(specs, labels):
         adapter = get_adapter(spec.adapter)
-        obj = adapter.load_model(spec.path, spec.checkout, "cpu" if executor == "ray" else device)
+        try:
+            obj = adapter.load_model(spec.path, spec.checkout, "cpu" if executor == "ray" else device)
+        except StomaxError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - a missing file, a bad checkout: say which model
+            raise BenchConfigError(f"--model {lab}: adapter {spec.adapter!r} could not load the model "
+                                   f"({spec.path or 'packaged weights'}): {type(exc).__name__}: {exc}") from exc
         adapters.append(adapter)
         loaded.append(obj)
         infos[lab] = canonical(adapter.describe_model(obj) or {})
