@@ -87,7 +87,8 @@ def forget_checkout(checkout) -> None:
 
 # ------------------------------------------------------------------------------ stubs
 
-def _missing(name: str) -> bool:
+def missing_module(name: str) -> bool:
+    """True when ``name`` is neither imported nor importable (a stand-in may take its place)."""
     if name in sys.modules:
         return False
     try:
@@ -155,14 +156,14 @@ def install_stubs() -> list[str]:
         sys.modules[name] = m
         return m
 
-    if _missing("torch_scatter"):
+    if missing_module("torch_scatter"):
         m = mod("torch_scatter")
         m.scatter = _scatter
         m.scatter_add = lambda src, index, dim=-1, out=None, dim_size=None: _scatter(src, index, dim, out, dim_size, "sum")
         m.scatter_mean = lambda src, index, dim=-1, out=None, dim_size=None: _scatter(src, index, dim, out, dim_size, "mean")
         m.scatter_max = _unavailable("torch_scatter.scatter_max")
         done.append("torch_scatter")
-    if _missing("torch_sparse"):
+    if missing_module("torch_sparse"):
         m = mod("torch_sparse")
 
         class SparseTensor:  # noqa: D401 - stub
@@ -171,12 +172,12 @@ def install_stubs() -> list[str]:
 
         m.SparseTensor = SparseTensor
         done.append("torch_sparse")
-    if _missing("torch_cluster"):
+    if missing_module("torch_cluster"):
         m = mod("torch_cluster")
         m.radius_graph = _unavailable("torch_cluster.radius_graph")
         m.knn_graph = _unavailable("torch_cluster.knn_graph")
         done.append("torch_cluster")
-    if _missing("torch_geometric"):
+    if missing_module("torch_geometric"):
         g = mod("torch_geometric")
         nn_ = mod("torch_geometric.nn")
         inits = mod("torch_geometric.nn.inits")
@@ -193,7 +194,7 @@ def install_stubs() -> list[str]:
         nn_.inits = inits
         g.nn = nn_
         done.append("torch_geometric")
-    if _missing("ase"):
+    if missing_module("ase"):
         a = mod("ase")
         data = mod("ase.data")
         import numpy as np

@@ -105,6 +105,7 @@ from stomax.errors import AdapterError, SamplerValueError
 from stomax.hookspecs import hookimpl
 
 from . import _bfn_common as bfn
+from ._upstream import missing_module
 
 __all__ = ["GeoBFNAdapter", "ADAPTER", "geobfn_forward", "import_bfn_base", "build_model",
            "cpu_construction"]
@@ -249,15 +250,6 @@ def _standin_module(name: str, doc: str, **attrs) -> types.ModuleType:
     return mod
 
 
-def _missing(name: str) -> bool:
-    if name in sys.modules:
-        return False
-    try:
-        return importlib.util.find_spec(name) is None
-    except (ImportError, ValueError):
-        return True
-
-
 def install_import_standins() -> list[str]:
     """Stand-ins for what ``bfn_base`` imports, only where the real package is missing:
     ``torch_scatter`` (functional, :func:`_bfn_common.install_torch_scatter_standin`),
@@ -269,16 +261,16 @@ def install_import_standins() -> list[str]:
     done = []
     if bfn.install_torch_scatter_standin():
         done.append("torch_scatter")
-    if _missing("torch_geometric"):
+    if missing_module("torch_geometric"):
         from . import _upstream
 
         done.extend(n for n in _upstream.install_stubs() if n == "torch_geometric")
-    if _missing("torchdiffeq"):
+    if missing_module("torchdiffeq"):
         def odeint(*a, **k):
             raise AdapterError("torchdiffeq is a stomax import-only stand-in; pip install torchdiffeq")
         sys.modules["torchdiffeq"] = _standin_module("torchdiffeq", "stomax import-only stand-in", odeint=odeint)
         done.append("torchdiffeq")
-    if _missing("absl"):
+    if missing_module("absl"):
         absl = _standin_module("absl", "stomax import-only stand-in", logging=logging.getLogger("absl"))
         sys.modules["absl"] = absl
         sys.modules["absl.logging"] = absl.logging
