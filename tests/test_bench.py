@@ -130,8 +130,8 @@ def test_bench_writes_shards_manifests_and_reports(tmp_path):
     mans = sorted((out / "shards").rglob("s*.json"))
     assert len(mans) == 18 and len(list((out / "shards").rglob("s*.npz"))) == 18
     m = json.loads(mans[0].read_text())
-    for k in ("run_hash", "cell", "model", "model_info", "seed", "first_index", "count", "molecule_seeds",
-              "env", "timing", "samples_sha256"):
+    for k in ("run_hash", "stomax_version", "cell", "model", "model_info", "seed", "first_index", "count",
+              "molecule_seeds", "env", "timing", "samples_sha256"):
         assert k in m
     assert m["model_info"]["checkpoint_sha256"] == "fake-checkpoint-v1"
     assert m["cell"]["sampler_config"]["rng"] == "per_molecule"

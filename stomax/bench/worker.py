@@ -38,6 +38,12 @@ def environment(device: str = "cpu") -> dict:
     return env
 
 
+def _stomax_version() -> str:
+    import stomax
+
+    return stomax.__version__
+
+
 def _cpu_name() -> str:
     try:
         with open("/proc/cpuinfo") as f:
@@ -114,6 +120,7 @@ def sample_shard(adapter, model, task: dict, *, progress: Callable[[int], None] 
     idx = range(ref.first_index, ref.first_index + ref.count)
     manifest = {
         "format": 1,
+        "stomax_version": _stomax_version(),
         "run_hash": task["run_hash"],
         "cell": {"key": ref.cell_key, "sampler": cell.sampler, "params": canonical(cell.params),
                  "steps": cell.steps, "label": sampler.label() if hasattr(sampler, "label") else cell.sampler,
