@@ -32,6 +32,9 @@ def run(weights, n, steps, sampler="default", seed=0, batch_size=100, threads=1,
     from stomax.embedded.sample import sample
     from stomax.evaluate import evaluate
     model = load_embedded(path=weights)
+    if weights is None:
+        from stomax.embedded.loader import weights_path
+        weights = str(weights_path())
     wp = pathlib.Path(weights)
     if step is None:
         step = model.info.get("steps")
