@@ -78,7 +78,7 @@ def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, proto
     cache_key = config_hash({"shas": [m["samples_sha256"] for m in manifests], "dataset": dataset,
                              "protocol": protocol, "reference": reference_id,
                              "version": _version()})
-    cache = store.shard_dir(refs[0].cell_key) / "metrics.json"
+    cache = store.shard_dir(refs[0].row_key) / "metrics.json"
     if cache.exists():
         try:
             cached = json.loads(cache.read_text())

@@ -42,7 +42,7 @@ def run_local(tasks: Sequence[dict], adapter, model, *, progress: bool = True,
                     bar.update(k - _seen[0])
                     _seen[0] = k
 
-            bar.set_postfix_str(f"{labels.get(task['ref']['cell_key'], '')} seed {task['ref']['seed']}",
+            bar.set_postfix_str(f"{labels.get(task['ref']['row_key'], '')} seed {task['ref']['seed']}",
                                 refresh=False)
             m = run_shard(adapter, model, task, progress=tick)
             tick(task["ref"]["count"])

@@ -4,8 +4,8 @@ moment leaves only complete shards behind.
 Layout::
 
     OUT/bench.json                          run configuration and its hash (refuses a changed one)
-    OUT/shards/<cell key>/s<seed>_<first>_<count>.npz    samples (SPEC 3 molecule arrays)
-    OUT/shards/<cell key>/s<seed>_<first>_<count>.json   manifest, written last
+    OUT/shards/<row key>/s<seed>_<first>_<count>.npz     samples (SPEC 3 molecule arrays)
+    OUT/shards/<row key>/s<seed>_<first>_<count>.json    manifest, written last
     OUT/results.{json,md,csv}, OUT/*.png     reports (re-rendered by ``stomax bench report``)
 
 Every file is written to a temporary name in the same directory, flushed, fsynced and moved
@@ -122,7 +122,7 @@ def read_molecules_npz(path: Path) -> dict:
 class ShardRef:
     """Where one (cell, seed, chunk) shard lives."""
 
-    cell_key: str
+    row_key: str
     seed: int
     first_index: int
     count: int
@@ -132,7 +132,7 @@ class ShardRef:
         return f"s{self.seed}_{self.first_index:08d}_{self.count}"
 
     def as_dict(self) -> dict:
-        return {"cell_key": self.cell_key, "seed": self.seed, "first_index": self.first_index,
+        return {"row_key": self.row_key, "seed": self.seed, "first_index": self.first_index,
                 "count": self.count}
 
 
@@ -209,11 +209,11 @@ class Store:
                 fcntl.flock(f.fileno(), fcntl.LOCK_UN)
 
     # ------------------------------------------------------------ shards
-    def shard_dir(self, cell_key: str) -> Path:
-        return self.root / SHARD_DIR / cell_key
+    def shard_dir(self, row_key: str) -> Path:
+        return self.root / SHARD_DIR / row_key
 
     def paths(self, ref: ShardRef) -> tuple[Path, Path]:
-        d = self.shard_dir(ref.cell_key)
+        d = self.shard_dir(ref.row_key)
         return d / (ref.stem + ".npz"), d / (ref.stem + ".json")
 
     def clean_temporaries(self) -> int:

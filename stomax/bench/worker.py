@@ -2,7 +2,7 @@
 
 A task is a plain JSON-able dict (it crosses process and machine boundaries for Ray)::
 
-    {"ref": {cell_key, seed, first_index, count}, "cell": {sampler, params, steps},
+    {"ref": {row_key, seed, first_index, count}, "cell": {sampler, params, steps},
      "run_hash": ..., "model": {adapter, path, checkout}, "model_info": {...},
      "out": "/abs/out/dir", "batch_size": 100, "device": "cpu"}
 """
@@ -122,7 +122,8 @@ def sample_shard(adapter, model, task: dict, *, progress: Callable[[int], None] 
         "format": 1,
         "stomax_version": _stomax_version(),
         "run_hash": task["run_hash"],
-        "cell": {"key": ref.cell_key, "sampler": cell.sampler, "params": canonical(cell.params),
+        "row_key": ref.row_key,
+        "cell": {"key": cell.key(), "sampler": cell.sampler, "params": canonical(cell.params),
                  "steps": cell.steps, "label": sampler.label() if hasattr(sampler, "label") else cell.sampler,
                  "sampler_config": sampler.config() if hasattr(sampler, "config") else None},
         "model": task["model"],
