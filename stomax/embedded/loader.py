@@ -90,12 +90,13 @@ def load_embedded(device: str = "cpu", path=None) -> EmbeddedModel:
         info = json.loads(jp.read_text())
     except (FileNotFoundError, OSError, ValueError):
         pass
-    if not info and path is not None:  # a snapshot inside a training run directory
+    if "architecture" not in info and path is not None:  # a snapshot in a training run directory
         import pathlib
         cfg = pathlib.Path(path).parent / "config.json"
         if cfg.exists():
             c = json.loads(cfg.read_text())
-            info = {"architecture": c["model"], "T": c["args"]["T"]}
+            info = {"architecture": c["model"], "T": c["args"]["T"],
+                    "steps": info.get("step"), "wall_s": info.get("wall_s")}
     arch = info.get("architecture", {})
     net = EGNNDynamics(in_node_nf=arch.get("in_node_nf", 6), hidden=arch.get("hidden", 128),
                        n_layers=arch.get("n_layers", 4), coords_range=arch.get("coords_range", 15.0))
