@@ -232,9 +232,9 @@ def test_data_row_scores_training_molecules_the_same_way(tmp_path, monkeypatch):
     res = CliRunner().invoke(bench_command, ["--plugin", FAKE, "--model", "benchfake", "--no-progress",
                                              "--samplers", "stomax", "--n-samples", 10, "--out", str(out)])
     assert res.exit_code == 0, res.output
-    assert "| Data |" in res.output and "train split, 10 random molecules" in res.output
-    data = results(out)["data_row"]
-    assert data["n_molecules"] == 10 and data["mol_stability"] > 0.5
+    assert "| Data |" in res.output and "train split, 30 random molecules" in res.output
+    data = results(out)["data_row"]  # at least 5000 molecules, here all 30 there are
+    assert data["n_molecules"] == 30 and data["mol_stability"] > 0.5
 
 
 def test_report_on_unfinished_run_marks_partial_rows(tmp_path):

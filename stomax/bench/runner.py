@@ -21,6 +21,9 @@ DEFAULT_SAMPLERS = "default,stomax,ddim"
 DEFAULT_N_SAMPLES = 100
 DEFAULT_STEPS = "50"
 DEFAULT_BATCH_SIZE = 100
+#: the Data row scores at least this many training molecules (about a second): its sampling
+#: noise stays well below the rows' (the paper's Data row is the whole set)
+DATA_ROW_MOLECULES = 5000
 
 
 def _reference(novelty: bool, dataset: str):
@@ -169,8 +172,8 @@ def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = Fal
     rows = build_rows(plan, evaluated, labels, run_hash)
     title = header(plan, rows, protocol)
     figures = draw_interpolation(rows, store.root, title=plan.dataset.upper())
-    data = (evaluation_data_row(store, plan.dataset, plan.n_samples * len(plan.seeds), protocol=protocol)
-            if data_row else None)
+    n_data = max(plan.n_samples * len(plan.seeds), DATA_ROW_MOLECULES)
+    data = evaluation_data_row(store, plan.dataset, n_data, protocol=protocol) if data_row else None
     rep = write_reports(store, plan, rows, run_hash=run_hash, protocol=protocol, figures=figures,
                         data=data)
     echo(rep["markdown"])
