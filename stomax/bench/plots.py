@@ -13,8 +13,8 @@ from typing import Sequence
 from .plan import steps_label
 from .store import atomic_path
 
-METRICS = (("atom_stability", "atom stab."), ("mol_stability", "mol stab."),
-           ("validity", "valid"), ("valid_and_unique", "V*U"))
+METRICS = (("atom_stability", "atom stab.", "o", "-"), ("mol_stability", "mol stab.", "s", "-"),
+           ("validity", "valid", "^", "-"), ("valid_and_unique", "V*U", "x", "--"))
 AXES = (("p_prime", "p'  (0 = StoMax, 1 = Markov)"), ("p_double_prime", "p''  (1 = Markov, 0 = DDIM)"))
 
 
@@ -71,10 +71,11 @@ def draw_interpolation(rows: Sequence[dict], out_dir: Path, title: str = "") -> 
                                 squeeze=False)
         for ax, (axis, xlabel, pts) in zip(axs[0], panels):
             xs = [x for x, _ in pts]
-            for key, name in METRICS:
+            for key, name, marker, style in METRICS:
                 ys = [100 * r[key] if r.get(key) is not None else float("nan") for _, r in pts]
                 err = [100 * ((r.get("std") or {}).get(key) or 0.0) for _, r in pts]
-                ax.errorbar(xs, ys, yerr=err if any(err) else None, marker="o", capsize=3, label=name)
+                ax.errorbar(xs, ys, yerr=err if any(err) else None, marker=marker, linestyle=style,
+                            capsize=3, label=name)
             ax.set_xlabel(xlabel)
             ax.set_xlim(-0.05, 1.05)
             if axis == "p_double_prime":
