@@ -18,7 +18,6 @@ from __future__ import annotations
 import os
 import pickle
 import resource
-import sys
 import tempfile
 import time
 import warnings
@@ -45,11 +44,13 @@ def edm_cpu(P, T, mask):
         return None
     import torch
 
-    sys.path.insert(0, repo)
+    from stomax_adapters._upstream import import_checkout
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        from qm9.analyze import analyze_stability_for_molecules
-        from configs.datasets_config import get_dataset_info
+        analyze, datasets_config = import_checkout(repo, ["qm9.analyze", "configs.datasets_config"])
+    analyze_stability_for_molecules = analyze.analyze_stability_for_molecules
+    get_dataset_info = datasets_config.get_dataset_info
     from rdkit import RDLogger
 
     RDLogger.DisableLog("rdApp.*")

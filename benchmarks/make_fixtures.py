@@ -46,12 +46,13 @@ def edm_reference(s):
     repo = os.environ.get("STOMAX_EDM_REPO")
     if not repo:
         return None
-    sys.path.insert(0, repo)
+    from stomax_adapters._upstream import git_commit, import_checkout
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        from qm9 import analyze, rdkit_functions
-        from configs.datasets_config import get_dataset_info
-    info = get_dataset_info("qm9", False)
+        analyze, rdkit_functions, datasets_config = import_checkout(
+            repo, ["qm9.analyze", "qm9.rdkit_functions", "configs.datasets_config"])
+    info = datasets_config.get_dataset_info("qm9", False)
     metrics = rdkit_functions.BasicMolecularMetrics(info, dataset_smiles_list=[])
     out = []
     for m in range(len(s["positions"])):
@@ -62,14 +63,7 @@ def edm_reference(s):
         valid, _ = metrics.compute_validity([(pos, at)])
         out.append({"stable": bool(stable), "n_stable_atoms": int(n_stable), "n_atoms": int(n),
                     "valid": len(valid) == 1, "smiles": valid[0] if valid else None})
-    commit = "unknown"
-    try:
-        import subprocess
-
-        commit = subprocess.check_output(["git", "-C", repo, "rev-parse", "HEAD"], text=True).strip()
-    except Exception:
-        pass
-    return {"edm_commit": commit, "molecules": out}
+    return {"edm_commit": git_commit(repo) or "unknown", "molecules": out}
 
 
 def main():
