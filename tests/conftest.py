@@ -5,6 +5,7 @@ import os
 from pathlib import Path
 
 import pytest
+import torch
 
 UPSTREAMS = {
     "edm": ("STOMAX_EDM_REPO", "equivariant_diffusion/en_diffusion.py"),
@@ -39,3 +40,12 @@ def geobfn_repo() -> Path:
 @pytest.fixture
 def unigem_repo() -> Path:
     return upstream_repo("unigem")
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Tiny models: torch's intra-op threads only contend (100x slower on a busy 2-core box)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -21,12 +21,8 @@ pytestmark = pytest.mark.integration
 
 
 @pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny models: torch's intra-op threads only contend (100x slower on a busy 2-core box)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+def one_thread(one_torch_thread):
+    """Every test of this module runs torch on one thread (see conftest)."""
 
 
 def batch(B=3, N=6, dtype=torch.float32):

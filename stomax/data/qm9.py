@@ -350,10 +350,7 @@ def write_edm_layout(out_dir, splits=SPLITS, smiles: bool = True, force: bool = 
         if path.exists() and not force and old.get("source") == stamp["source"]:
             written[split] = (path, "kept")
             continue
-        arrays = edm_arrays(split)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
+        _atomic_save(path, **edm_arrays(split))
         written[split] = (path, "written")
     if smiles:
         path = out / "qm9_smiles.pickle"
@@ -383,10 +380,7 @@ def write_arrays(out_dir, splits=SPLITS, force: bool = False) -> dict:
         if path.exists() and not force and stamp.exists() and stamp.read_text() == _source_key():
             written[split] = (path, "kept")
             continue
-        d = load_split(split)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, **d)
-        os.replace(tmp, path)
+        _atomic_save(path, **load_split(split))
         stamp.write_text(_source_key())
         written[split] = (path, "written")
     return written
