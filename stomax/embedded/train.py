@@ -144,6 +144,9 @@ def build_parser():
     p.add_argument("--ckpt-minutes", type=float, default=4.0)
     p.add_argument("--snapshot-minutes", type=float, default=20.0)
     p.add_argument("--init", default=None, help="weights-only state dict to start from (fresh run only)")
+    p.add_argument("--bf16", action="store_true",
+                   help="bfloat16 autocast for the forward pass (weights, optimiser and EMA stay "
+                        "float32); ~1.3x faster on CPUs with AMX / AVX512-BF16")
     return p
 
 
@@ -223,7 +226,8 @@ def main(argv=None):
         x, h = P[idx_t], features(Ty[idx_t], Ch[idx_t])
         for g in opt.param_groups:
             g["lr"] = lr_at(step, args)
-        loss = diffusion_loss(model, sched, x, h, gen)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
+            loss = diffusion_loss(model, sched, x, h, gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         # adaptive clipping in EDM's spirit: 1.5 x mean + 2 x std of recent gradient norms
