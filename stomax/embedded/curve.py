@@ -3,6 +3,8 @@
     nice -n 10 python -m stomax.embedded.curve --weights /work/runs/embedded/ema_step3000.pt \
         --n 100 --steps 100 --sampler default --seed 0
 
+    python -m stomax.embedded.curve --plot docs/embedded_learning_curve.png
+
 Row: step, train wall seconds, sampler, n molecules, sampling steps, seed, atom / molecule
 stability, validity, uniqueness, V*U, sampling wall seconds.  Written to
 ``stomax/embedded/weights/learning_curve.csv`` by default.  With ``--save-npz`` the samples are
@@ -70,6 +72,66 @@ def run(weights, n, steps, sampler="default", seed=0, batch_size=100, threads=1,
     return row
 
 
+def read_curve(curve=CURVE) -> list[dict]:
+    """The learning-curve rows, numbers parsed."""
+    rows = []
+    for r in csv.DictReader(open(curve)):
+        for k in r:
+            if k != "sampler":
+                r[k] = float(r[k]) if r[k] not in ("", None) else float("nan")
+        rows.append(r)
+    return rows
+
+
+def projection(rows, target=0.95, min_step=5000, setting=(100, 500)):
+    """Rough plan for the next round: fit ``1 - atom_stability ~ a * step^-b`` to the default-
+    sampler rows of one setting (molecules, steps) from ``min_step`` on, and return the fit and
+    the step where atom stability would reach ``target`` (None where the fit does not fall)."""
+    pts = [(r["step"], 1 - r["atom_stability"]) for r in rows
+           if r["sampler"] == "default" and (r["n_molecules"], r["n_steps"]) == setting
+           and r["step"] >= min_step]
+    pts = sorted(dict(pts).items())
+    if len(pts) < 2:
+        return None
+    x = np.log([p[0] for p in pts])
+    y = np.log([max(p[1], 1e-6) for p in pts])
+    slope, icpt = np.polyfit(x, y, 1)
+    b = -slope
+    need = float(np.exp((np.log(1 - target) - icpt) / slope)) if b > 0 else None
+    return dict(points=len(pts), exponent=float(b), steps_for_target=need, target=target)
+
+
+def plot_curve(png, curve=CURVE):
+    """Atom / molecule stability and validity of the default sampler against training steps
+    (and training hours on the top axis)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rows = [r for r in read_curve(curve) if r["sampler"] == "default"]
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    styles = {"atom_stability": ("atom stability", "C0"), "mol_stability": ("molecule stability", "C1"),
+              "validity": ("validity", "C2")}
+    settings = sorted({(int(r["n_molecules"]), int(r["n_steps"])) for r in rows})
+    markers = dict(zip(settings, "os^Dv"))
+    for key, (label, colour) in styles.items():
+        for st in settings:
+            pts = sorted((r["step"], 100 * r[key]) for r in rows
+                         if (int(r["n_molecules"]), int(r["n_steps"])) == st)
+            ax.plot(*zip(*pts), marker=markers[st], color=colour,
+                    ls="-" if st == (100, 500) else "none",
+                    label=f"{label} ({st[0]} mol, {st[1]} steps)")
+    ax.set_xlabel("training steps (batch 64)")
+    ax.set_ylabel("% (default sampler)")
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left")
+    ax.set_title("embedded model: learning curve", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+    return png
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--weights", default=None, help="weights-only state dict (default: packaged)")
@@ -81,7 +143,13 @@ def main(argv=None):
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--save-npz", default=None)
     p.add_argument("--curve", default=str(CURVE), help="CSV to append to ('' = none)")
+    p.add_argument("--plot", default=None, metavar="PNG",
+                   help="draw the curve from --curve into PNG (and print the projection); no sampling")
     a = p.parse_args(argv)
+    if a.plot:
+        plot_curve(a.plot, a.curve)
+        print(json.dumps(projection(read_curve(a.curve))))
+        return
     row = run(a.weights, a.n, a.steps, a.sampler, a.seed, a.batch_size, a.threads, a.save_npz,
               a.curve or None)
     print(json.dumps(row))
