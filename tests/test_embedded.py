@@ -186,3 +186,22 @@ def test_registered_through_entry_point_and_generic_loop():
                     node_mask=mask)
     assert x.shape == (2, 6, 9) and torch.isfinite(x).all()
     assert torch.allclose(x[..., :3].sum(1), torch.zeros(2, 3), atol=1e-4)
+
+
+# ----------------------------------------------------------------------------- training
+
+def test_training_timesteps_uniform_and_low_t_mixture():
+    from stomax.embedded.train import draw_t, parse_low_t
+
+    # without --low-t the draw is EDM's uniform t and the RNG stream is torch.randint's alone
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    assert torch.equal(draw_t(64, 1000, g1), torch.randint(0, 1001, (64,), generator=g2))
+    g = torch.Generator().manual_seed(0)
+    t = draw_t(200_000, 1000, g, parse_low_t("0.6,300"))
+    assert t.min() == 0 and t.max() == 1000
+    # P(t <= 300) = 0.6 + 0.4 * 301/1001
+    assert abs(float((t <= 300).float().mean()) - (0.6 + 0.4 * 301 / 1001)) < 0.005
+    for bad in ("0.6", "1.5,300", "0.5,-1", "a,b"):
+        with pytest.raises(SystemExit, match="--low-t"):
+            parse_low_t(bad)
+    assert parse_low_t(None) is None

@@ -91,11 +91,35 @@ def lr_at(step, args):
     return args.min_lr + 0.5 * (args.lr - args.min_lr) * (1 + math.cos(math.pi * p))
 
 
-def diffusion_loss(model, sched, x, h, gen):
+def parse_low_t(spec):
+    """``"P,TMAX"`` -> (P, TMAX): draw t from {0..TMAX} with probability P, else from {0..T}."""
+    if not spec:
+        return None
+    try:
+        p, tmax = spec.split(",")
+        p, tmax = float(p), int(tmax)
+    except ValueError:
+        raise SystemExit(f"--low-t wants P,TMAX (e.g. 0.6,300), got {spec!r}") from None
+    if not (0.0 <= p <= 1.0 and tmax >= 0):
+        raise SystemExit(f"--low-t: P must lie in [0, 1] and TMAX >= 0, got {spec!r}")
+    return p, tmax
+
+
+def draw_t(B, T, gen, low_t=None):
+    """Training timesteps: uniform on {0..T} (EDM), or the low-t mixture of ``parse_low_t``."""
+    t = torch.randint(0, T + 1, (B,), generator=gen)
+    if low_t is not None:
+        p, tmax = low_t
+        pick = torch.rand(B, generator=gen) < p
+        t = torch.where(pick, torch.randint(0, min(tmax, T) + 1, (B,), generator=gen), t)
+    return t
+
+
+def diffusion_loss(model, sched, x, h, gen, low_t=None):
     """EDM l2 loss on one same-size batch. x (B,n,3) zero-CoM, h (B,n,F)."""
     B, n, _ = x.shape
     nm = torch.ones(B, n, dtype=torch.bool)
-    t = torch.randint(0, sched.T + 1, (B,), generator=gen)
+    t = draw_t(B, sched.T, gen, low_t)
     mu, sigma = sched.at(t)
     mu, sigma = mu.view(B, 1, 1), sigma.view(B, 1, 1)
     ex = remove_mean(torch.randn(B, n, 3, generator=gen), nm)
@@ -144,6 +168,9 @@ def build_parser():
     p.add_argument("--ckpt-minutes", type=float, default=4.0)
     p.add_argument("--snapshot-minutes", type=float, default=20.0)
     p.add_argument("--init", default=None, help="weights-only state dict to start from (fresh run only)")
+    p.add_argument("--low-t", default=None, metavar="P,TMAX",
+                   help="draw t from {0..TMAX} with probability P (else uniform on {0..T}): more "
+                        "training where the final bond lengths are decided (default: uniform, EDM)")
     p.add_argument("--bf16", action="store_true",
                    help="bfloat16 autocast for the forward pass (weights, optimiser and EMA stay "
                         "float32); ~1.3x faster on CPUs with AMX / AVX512-BF16")
@@ -156,6 +183,7 @@ def main(argv=None):
     os.makedirs(args.out, exist_ok=True)
     ckpt_path = os.path.join(args.out, "ckpt.pt")
     stop_time = _parse_stop(args.stop_at)
+    low_t = parse_low_t(args.low_t)
 
     sched = Schedule(args.T)
     model = EGNNDynamics(in_node_nf=NUM_CLASSES + 1, hidden=args.hidden, n_layers=args.layers)
@@ -227,7 +255,7 @@ def main(argv=None):
         for g in opt.param_groups:
             g["lr"] = lr_at(step, args)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
-            loss = diffusion_loss(model, sched, x, h, gen)
+            loss = diffusion_loss(model, sched, x, h, gen, low_t)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         # adaptive clipping in EDM's spirit: 1.5 x mean + 2 x std of recent gradient norms
