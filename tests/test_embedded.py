@@ -205,3 +205,27 @@ def test_training_timesteps_uniform_and_low_t_mixture():
         with pytest.raises(SystemExit, match="--low-t"):
             parse_low_t(bad)
     assert parse_low_t(None) is None
+
+
+def test_training_resumes_exactly_and_logs_its_phases(tmp_path, one_torch_thread):
+    import json
+
+    from stomax.embedded.train import main as train
+
+    common = ["--hidden", "16", "--layers", "1", "--batch-size", "8", "--warmup", "2",
+              "--decay-steps", "6", "--log-every", "2", "--low-t", "0.5,100"]
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    train(["--out", str(straight), "--max-steps", "6", *common])
+    train(["--out", str(split), "--max-steps", "3", *common])
+    train(["--out", str(split), "--max-steps", "6", *common])   # resumes from ckpt.pt at step 3
+    a = torch.load(straight / "ckpt.pt", weights_only=False)
+    b = torch.load(split / "ckpt.pt", weights_only=False)
+    assert a["step"] == b["step"] == 6
+    for part in ("model", "ema"):
+        for k in a[part]:
+            assert torch.equal(a[part][k], b[part][k]), (part, k)
+    phases = [json.loads(l) for l in (split / "phases.jsonl").read_text().splitlines()]
+    assert [p["start_step"] for p in phases] == [0, 3]
+    assert "--low-t" in phases[1]["argv"]
+    loss = (split / "loss.csv").read_text().splitlines()
+    assert loss[0] == "step,wall_s,loss,lr" and [r.split(",")[0] for r in loss[1:]] == ["2", "4", "6"]

@@ -69,6 +69,10 @@ def export(run_dir: str, out_dir: pathlib.Path = WEIGHTS_DIR, name: str = "qm9_s
                   f"run directory, python -m stomax.embedded.train --out RUN_DIR (exact resume)",
         "train_args": a,
     }
+    phases = run / "phases.jsonl"
+    if phases.exists():
+        rows = [json.loads(l) for l in phases.read_text().splitlines() if l.strip()]
+        info["phases"] = [r for r in rows if r["start_step"] < int(step)]
     (out_dir / f"{name}.json").write_text(json.dumps(info, indent=1) + "\n")
     return info
 

@@ -186,6 +186,7 @@ def main(argv=None):
     low_t = parse_low_t(args.low_t)
 
     sched = Schedule(args.T)
+    torch.manual_seed(args.seed)  # the initial weights are part of the recipe
     model = EGNNDynamics(in_node_nf=NUM_CLASSES + 1, hidden=args.hidden, n_layers=args.layers)
     ema = EGNNDynamics(in_node_nf=NUM_CLASSES + 1, hidden=args.hidden, n_layers=args.layers)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr, amsgrad=True, weight_decay=1e-12)
@@ -206,10 +207,17 @@ def main(argv=None):
     for p_ in ema.parameters():
         p_.requires_grad_(False)
     n_params = count_parameters(model)
+    hardware = (f"{platform.processor() or platform.machine()}, {args.threads} CPU thread(s), "
+                f"torch {torch.__version__}")
     with open(os.path.join(args.out, "config.json"), "w") as f:
-        json.dump(dict(model=model.config, n_params=n_params, args=vars(args),
-                       hardware=f"{platform.processor() or platform.machine()}, "
-                                f"{args.threads} CPU thread(s), torch {torch.__version__}"), f, indent=1)
+        json.dump(dict(model=model.config, n_params=n_params, args=vars(args), hardware=hardware),
+                  f, indent=1)
+    # one line per invocation: the recipe of a multi-phase run (export ships it with the weights)
+    with open(os.path.join(args.out, "phases.jsonl"), "a") as f:
+        f.write(json.dumps(dict(start_step=step, start_wall_s=round(wall, 1),
+                                utc=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%MZ"),
+                                argv=sys.argv[1:] if argv is None else list(argv),
+                                hardware=hardware)) + "\n")
     print(f"model {model.config} params {n_params}", flush=True)
 
     buckets = load_buckets()
