@@ -102,8 +102,8 @@ def projection(rows, target=0.95, min_step=5000, setting=(100, 500)):
 
 
 def plot_curve(png, curve=CURVE):
-    """Atom / molecule stability and validity of the default sampler against training steps
-    (and training hours on the top axis)."""
+    """Atom / molecule stability and validity of the default sampler against training wall
+    time, the points labelled with their training step."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -115,12 +115,16 @@ def plot_curve(png, curve=CURVE):
     markers = dict(zip(settings, "os^Dv"))
     for key, (label, colour) in styles.items():
         for st in settings:
-            pts = sorted((r["step"], 100 * r[key]) for r in rows
+            pts = sorted((r["train_wall_s"] / 3600, 100 * r[key], int(r["step"])) for r in rows
                          if (int(r["n_molecules"]), int(r["n_steps"])) == st)
-            ax.plot(*zip(*pts), marker=markers[st], color=colour,
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker=markers[st], color=colour,
                     ls="-" if st == (100, 500) else "none",
                     label=f"{label} ({st[0]} mol, {st[1]} steps)")
-    ax.set_xlabel("training steps (batch 64)")
+            if key == "atom_stability" and st == (100, 500):
+                for h, y, step in pts:
+                    ax.annotate(f"{step // 1000}k", (h, y), textcoords="offset points",
+                                xytext=(0, 5), ha="center", fontsize=6, color="0.3")
+    ax.set_xlabel("training wall time (h, CPU; labels: steps of batch 64)")
     ax.set_ylabel("% (default sampler)")
     ax.set_ylim(0, 100)
     ax.grid(alpha=0.3)
