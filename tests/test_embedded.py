@@ -217,7 +217,7 @@ def test_training_resumes_exactly_and_logs_its_phases(tmp_path, one_torch_thread
     straight, split = tmp_path / "straight", tmp_path / "split"
     train(["--out", str(straight), "--max-steps", "6", *common])
     train(["--out", str(split), "--max-steps", "3", *common])
-    train(["--out", str(split), "--max-steps", "6", *common])   # resumes from ckpt.pt at step 3
+    train(["--out", str(split), "--max-steps", "6", "--device", "auto", *common])  # resumes at 3
     a = torch.load(straight / "ckpt.pt", weights_only=False)
     b = torch.load(split / "ckpt.pt", weights_only=False)
     assert a["step"] == b["step"] == 6
@@ -227,5 +227,10 @@ def test_training_resumes_exactly_and_logs_its_phases(tmp_path, one_torch_thread
     phases = [json.loads(l) for l in (split / "phases.jsonl").read_text().splitlines()]
     assert [p["start_step"] for p in phases] == [0, 3]
     assert "--low-t" in phases[1]["argv"]
+    for bad, msg in (("gpu", "use cpu, cuda"), ("cuda:7", "CUDA is not available")):
+        if msg == "CUDA is not available" and torch.cuda.is_available():
+            continue
+        with pytest.raises(SystemExit, match=msg):
+            train(["--out", str(tmp_path / "bad"), "--device", bad, *common])
     loss = (split / "loss.csv").read_text().splitlines()
     assert loss[0] == "step,wall_s,loss,lr" and [r.split(",")[0] for r in loss[1:]] == ["2", "4", "6"]

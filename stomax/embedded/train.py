@@ -116,15 +116,19 @@ def draw_t(B, T, gen, low_t=None):
 
 
 def diffusion_loss(model, sched, x, h, gen, low_t=None):
-    """EDM l2 loss on one same-size batch. x (B,n,3) zero-CoM, h (B,n,F)."""
+    """EDM l2 loss on one same-size batch. x (B,n,3) zero-CoM, h (B,n,F).
+
+    Every random draw comes from the CPU generator ``gen`` (then moves to ``x.device``), so a
+    run resumes exactly and draws the same t and noise on any device."""
     B, n, _ = x.shape
-    nm = torch.ones(B, n, dtype=torch.bool)
+    dev = x.device
+    nm = torch.ones(B, n, dtype=torch.bool, device=dev)
     t = draw_t(B, sched.T, gen, low_t)
     mu, sigma = sched.at(t)
-    mu, sigma = mu.view(B, 1, 1), sigma.view(B, 1, 1)
-    ex = remove_mean(torch.randn(B, n, 3, generator=gen), nm)
-    eh = torch.randn(B, n, h.shape[-1], generator=gen)
-    px, ph = model(mu * x + sigma * ex, mu * h + sigma * eh, t.float() / sched.T, nm)
+    mu, sigma = mu.view(B, 1, 1).to(dev), sigma.view(B, 1, 1).to(dev)
+    ex = remove_mean(torch.randn(B, n, 3, generator=gen).to(dev), nm)
+    eh = torch.randn(B, n, h.shape[-1], generator=gen).to(dev)
+    px, ph = model(mu * x + sigma * ex, mu * h + sigma * eh, t.float().to(dev) / sched.T, nm)
     err = ((px - ex) ** 2).sum((1, 2)) + ((ph - eh) ** 2).sum((1, 2))
     return (err / (n * (3 + h.shape[-1]))).mean()
 
@@ -148,6 +152,20 @@ def _parse_stop(s):
     return float(s)
 
 
+def pick_device(spec: str) -> torch.device:
+    """``auto`` (cuda when available), ``cpu``, ``cuda`` or ``cuda:N``, with a clear error."""
+    if spec == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(spec)
+    except RuntimeError as exc:
+        raise SystemExit(f"--device {spec!r}: {exc}; use cpu, cuda, cuda:N or auto") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit(f"--device {spec}: CUDA is not available to torch {torch.__version__}; "
+                         "use --device cpu (or install a CUDA build of torch)")
+    return dev
+
+
 def build_parser():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True, help="run directory (checkpoints, loss.csv)")
@@ -162,6 +180,7 @@ def build_parser():
     p.add_argument("--T", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1 or auto (cuda when available)")
     p.add_argument("--max-steps", type=int, default=10 ** 9)
     p.add_argument("--stop-at", default=None, help="UTC HH:MM or unix time to stop cleanly")
     p.add_argument("--log-every", type=int, default=50)
@@ -180,6 +199,7 @@ def build_parser():
 def main(argv=None):
     args = build_parser().parse_args(argv)
     torch.set_num_threads(args.threads)
+    device = pick_device(args.device)
     os.makedirs(args.out, exist_ok=True)
     ckpt_path = os.path.join(args.out, "ckpt.pt")
     stop_time = _parse_stop(args.stop_at)
@@ -192,10 +212,11 @@ def main(argv=None):
     opt = torch.optim.Adam(model.parameters(), lr=args.lr, amsgrad=True, weight_decay=1e-12)
     gen = torch.Generator().manual_seed(args.seed)
     step, wall, epoch, pos_in_epoch = 0, 0.0, 0, 0
+    ck = None
     if os.path.exists(ckpt_path):
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         model.load_state_dict(ck["model"]); ema.load_state_dict(ck["ema"])
-        opt.load_state_dict(ck["opt"]); gen.set_state(ck["gen"])
+        gen.set_state(ck["gen"])
         step, wall, epoch, pos_in_epoch = ck["step"], ck["wall"], ck["epoch"], ck["pos_in_epoch"]
         print(f"resumed from {ckpt_path}: step {step}, wall {wall:.0f}s", flush=True)
     else:
@@ -206,9 +227,14 @@ def main(argv=None):
         ema.load_state_dict(model.state_dict())
     for p_ in ema.parameters():
         p_.requires_grad_(False)
+    model.to(device); ema.to(device)
+    if ck is not None:   # after .to(device): Adam's moments follow the parameters' device
+        opt.load_state_dict(ck["opt"])
     n_params = count_parameters(model)
     hardware = (f"{platform.processor() or platform.machine()}, {args.threads} CPU thread(s), "
                 f"torch {torch.__version__}")
+    if device.type == "cuda":
+        hardware += f", {torch.cuda.get_device_name(device)}"
     with open(os.path.join(args.out, "config.json"), "w") as f:
         json.dump(dict(model=model.config, n_params=n_params, args=vars(args), hardware=hardware),
                   f, indent=1)
@@ -220,7 +246,7 @@ def main(argv=None):
                                 hardware=hardware)) + "\n")
     print(f"model {model.config} params {n_params}", flush=True)
 
-    buckets = load_buckets()
+    buckets = {n: tuple(a.to(device) for a in b) for n, b in load_buckets().items()}
     print("data: %d molecules in %d size buckets" % (sum(b[0].shape[0] for b in buckets.values()), len(buckets)), flush=True)
 
     loss_csv = os.path.join(args.out, "loss.csv")
@@ -258,11 +284,11 @@ def main(argv=None):
         n, idx = batches[pos_in_epoch]
         pos_in_epoch += 1
         P, Ty, Ch = buckets[n]
-        idx_t = torch.from_numpy(idx)
+        idx_t = torch.from_numpy(idx).to(device)
         x, h = P[idx_t], features(Ty[idx_t], Ch[idx_t])
         for g in opt.param_groups:
             g["lr"] = lr_at(step, args)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16):
             loss = diffusion_loss(model, sched, x, h, gen, low_t)
         opt.zero_grad(set_to_none=True)
         loss.backward()
