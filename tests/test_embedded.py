@@ -234,3 +234,28 @@ def test_training_resumes_exactly_and_logs_its_phases(tmp_path, one_torch_thread
             train(["--out", str(tmp_path / "bad"), "--device", bad, *common])
     loss = (split / "loss.csv").read_text().splitlines()
     assert loss[0] == "step,wall_s,loss,lr" and [r.split(",")[0] for r in loss[1:]] == ["2", "4", "6"]
+
+
+def test_learning_curve_rows_from_a_bench_run(tmp_path):
+    import csv
+
+    from click.testing import CliRunner
+
+    from stomax.bench.cli import bench_command
+    from stomax.embedded.curve import _append, plot_curve, read_curve, rows_from_bench
+
+    out = tmp_path / "b"
+    res = CliRunner().invoke(bench_command, ["--model", "embedded", "--samplers", "default,stomax",
+                                             "--n-samples", "3", "--steps", "2", "--no-progress",
+                                             "--no-data-row", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    rows = rows_from_bench(out)
+    info = load_embedded().info
+    assert [r["sampler"] for r in rows] == ["default", "stomax"]
+    assert all(r["step"] == info["steps"] and r["n_molecules"] == 3 and r["n_steps"] == 2 for r in rows)
+    curve = tmp_path / "curve.csv"
+    _append(rows, curve)
+    back = read_curve(curve)
+    assert [r["sampler"] for r in back] == ["default", "stomax"] and back[0]["n_molecules"] == 3.0
+    assert list(csv.reader(open(curve)))[0][0] == "step"
+    assert plot_curve(tmp_path / "c.png", curve).exists()

@@ -62,14 +62,47 @@ def run(weights, n, steps, sampler="default", seed=0, batch_size=100, threads=1,
                **{k: round(float(m[k]), 4) for k in ("atom_stability", "mol_stability", "validity",
                                                      "uniqueness", "valid_and_unique")})
     if curve:
-        curve = pathlib.Path(curve)
-        new = not curve.exists()
-        with open(curve, "a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=FIELDS)
-            if new:
-                w.writeheader()
-            w.writerow(row)
+        _append([row], curve)
     return row
+
+
+def _append(rows, curve=CURVE):
+    curve = pathlib.Path(curve)
+    new = not curve.exists()
+    with open(curve, "a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=FIELDS)
+        if new:
+            w.writeheader()
+        for row in rows:
+            w.writerow(row)
+
+
+def rows_from_bench(out_dir, threads=None) -> list[dict]:
+    """Learning-curve rows from a finished ``stomax bench --model embedded`` directory (its
+    ``results.json``): one per sampler row, the step and train wall time from the packaged
+    weights' JSON, which must be the checkpoint the bench ran (checked by sha256)."""
+    from stomax.embedded.loader import weights_path
+    doc = json.loads((pathlib.Path(out_dir) / "results.json").read_text())
+    with __import__("importlib").resources.as_file(weights_path(suffix=".json")) as p:
+        info = json.loads(pathlib.Path(p).read_text())
+    rows = []
+    for r in doc["rows"]:
+        sha = (r.get("model_info") or {}).get("checkpoint_sha256")
+        if sha and sha != info["sha256"]:
+            raise SystemExit(f"{out_dir} was run on checkpoint {sha[:12]}, the packaged weights are "
+                             f"{info['sha256'][:12]}: export those weights again or pick that run")
+        if not r.get("complete"):
+            raise SystemExit(f"{out_dir}: row {r['label']} is not complete ({r['n']}/{r['n_expected']})")
+        seeds = r["seeds"]
+        rows.append(dict(step=info["steps"], train_wall_s=info["wall_s"], sampler=r["label"],
+                         n_molecules=r["n"], n_steps=r["steps"],
+                         seed=seeds[0] if len(seeds) == 1 else "-".join(map(str, seeds)),
+                         sample_wall_s=round(float(r["sampling_seconds"] or 0), 1),
+                         threads=threads or (r.get("env") or {}).get("torch_threads", ""),
+                         **{k: round(float(r[k]), 4) for k in ("atom_stability", "mol_stability",
+                                                              "validity", "uniqueness",
+                                                              "valid_and_unique")}))
+    return rows
 
 
 def read_curve(curve=CURVE) -> list[dict]:
@@ -149,7 +182,15 @@ def main(argv=None):
     p.add_argument("--curve", default=str(CURVE), help="CSV to append to ('' = none)")
     p.add_argument("--plot", default=None, metavar="PNG",
                    help="draw the curve from --curve into PNG (and print the projection); no sampling")
+    p.add_argument("--from-bench", default=None, metavar="DIR",
+                   help="append the rows of a finished `stomax bench --model embedded` run; no sampling")
     a = p.parse_args(argv)
+    if a.from_bench:
+        rows = rows_from_bench(a.from_bench)
+        _append(rows, a.curve)
+        for r in rows:
+            print(json.dumps(r))
+        return
     if a.plot:
         plot_curve(a.plot, a.curve)
         print(json.dumps(projection(read_curve(a.curve))))
