@@ -161,7 +161,7 @@ def plot_curve(png, curve=CURVE):
     ax.set_ylabel("% (default sampler)")
     ax.set_ylim(0, 100)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left")
+    ax.legend(fontsize=7, loc="lower right")
     ax.set_title("embedded model: learning curve", fontsize=10)
     fig.tight_layout()
     fig.savefig(png, dpi=120)
