@@ -141,7 +141,7 @@ def plot_curve(png, curve=CURVE):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     rows = [r for r in read_curve(curve) if r["sampler"] == "default"]
-    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    fig, ax = plt.subplots(figsize=(8.6, 3.8))
     styles = {"atom_stability": ("atom stability", "C0"), "mol_stability": ("molecule stability", "C1"),
               "validity": ("validity", "C2")}
     settings = sorted({(int(r["n_molecules"]), int(r["n_steps"])) for r in rows})
@@ -161,7 +161,7 @@ def plot_curve(png, curve=CURVE):
     ax.set_ylabel("% (default sampler)")
     ax.set_ylim(0, 100)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     ax.set_title("embedded model: learning curve", fontsize=10)
     fig.tight_layout()
     fig.savefig(png, dpi=120)
