@@ -20,27 +20,15 @@ import numpy as np
 import torch
 
 
-@torch.no_grad()
 def denoise_from(model, z0, t0, sampler, seed=0):
-    """Noise the clean states ``z0`` (B, n, 9) to ``t0`` and sample them back to t = 0."""
-    from stomax.core import StepState, reverse_step
-    from stomax.noise import PerMoleculeNoise
-    from stomax.samplers import Coefficients
+    """Noise the clean states ``z0`` (B, n, 9) to ``t0`` and sample them back to t = 0 (the
+    embedded sampler's own batch loop and t = 0 decode, native steps t0, t0 - 1, ..., 0)."""
+    from stomax.embedded.sample import _sample_batch
 
-    B, n, _ = z0.shape
-    mask = torch.ones(B, n, dtype=torch.bool)
-    sched, T = model.schedule, model.schedule.T
-    noise = PerMoleculeNoise(seed, range(B))
-    z = float(sched.mu[t0]) * z0 + float(sched.sigma[t0]) * noise(z0, mask, 3)
-    for t in range(t0, 0, -1):
-        eps = model.predict_eps(z, t / T, mask)
-        c = Coefficients(float(sched.mu[t]), float(sched.sigma[t]), float(sched.mu[t - 1]),
-                         float(sched.sigma[t - 1]))
-        z = reverse_step(StepState(z, mask, 3, None, t / T, (t - 1) / T), eps, c,
-                         noise(z0, mask, 3), sampler)
-    eps = model.predict_eps(z, 0.0, mask)
-    x0 = (z - float(sched.sigma[0]) * eps) / float(sched.mu[0])
-    return x0[..., :3].numpy(), z[..., 3:3 + model.num_classes].argmax(-1).numpy()
+    mu, sigma = float(model.schedule.mu[t0]), float(model.schedule.sigma[t0])
+    pos, types, _ = _sample_batch(model, z0.shape[1], list(range(z0.shape[0])), list(range(t0, -1, -1)),
+                                  sampler, seed, start=lambda e: mu * z0 + sigma * e)
+    return pos, types
 
 
 def main(argv=None):

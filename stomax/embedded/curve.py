@@ -81,16 +81,15 @@ def rows_from_bench(out_dir, threads=None) -> list[dict]:
     """Learning-curve rows from a finished ``stomax bench --model embedded`` directory (its
     ``results.json``): one per sampler row, the step and train wall time from the packaged
     weights' JSON, which must be the checkpoint the bench ran (checked by sha256)."""
-    from stomax.embedded.loader import weights_path
+    from stomax.embedded.loader import load_embedded
     doc = json.loads((pathlib.Path(out_dir) / "results.json").read_text())
-    with __import__("importlib").resources.as_file(weights_path(suffix=".json")) as p:
-        info = json.loads(pathlib.Path(p).read_text())
+    info = load_embedded().info
     rows = []
     for r in doc["rows"]:
         sha = (r.get("model_info") or {}).get("checkpoint_sha256")
-        if sha and sha != info["sha256"]:
+        if sha and sha != info["checkpoint_sha256"]:
             raise SystemExit(f"{out_dir} was run on checkpoint {sha[:12]}, the packaged weights are "
-                             f"{info['sha256'][:12]}: export those weights again or pick that run")
+                             f"{info['checkpoint_sha256'][:12]}: export those weights again or pick that run")
         if not r.get("complete"):
             raise SystemExit(f"{out_dir}: row {r['label']} is not complete ({r['n']}/{r['n_expected']})")
         seeds = r["seeds"]

@@ -65,7 +65,11 @@ def _as_sampler(sampler):
 
 
 @torch.no_grad()
-def _sample_batch(model: EmbeddedModel, n: int, indices, grid, sampler, seed, progress=None):
+def _sample_batch(model: EmbeddedModel, n: int, indices, grid, sampler, seed, progress=None,
+                  start=None):
+    """One same-size batch over ``grid``, then the t = 0 decode.  ``start(noise)`` maps the
+    first per-molecule noise draw to the starting state (default: the noise itself, the prior
+    at t = T; a partial chain passes ``lambda e: mu_t0 z0 + sigma_t0 e``)."""
     from stomax.core import StepState, reverse_step
     from stomax.noise import PerMoleculeNoise, remove_mean
     from stomax.samplers import Coefficients
@@ -78,6 +82,8 @@ def _sample_batch(model: EmbeddedModel, n: int, indices, grid, sampler, seed, pr
     sched = model.schedule
     T = sched.T
     z = noise(like, mask, 3)
+    if start is not None:
+        z = start(z)
     for t, s in zip(grid[:-1], grid[1:]):
         eps = model.predict_eps(z, float(t) / T, mask)
         mu_t, sigma_t = (float(v) for v in (sched.mu[t], sched.sigma[t]))
