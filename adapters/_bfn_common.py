@@ -35,17 +35,14 @@ The t = 0 traps (SPEC 5.3)
 """
 from __future__ import annotations
 
-import contextlib
 import math
 import warnings
 from typing import Callable, Sequence
 
 import torch
 
-from stomax.core import StepState, reverse_step
 from stomax.errors import SamplerValueError, StomaxWarning
 from stomax.grid import check_snr_increasing
-from stomax.noise import molecule_seed
 from stomax.samplers import Coefficients, Sampler, make_markov
 
 #: adapter options shared by the BFN adapters (``use(..., options={...})`` / ``--param``)
@@ -59,6 +56,20 @@ BFN_OPTIONS = {
 }
 
 FIRST_STEP_CHOICES = ("posterior", "family")
+
+
+def check_options(options: dict) -> dict:
+    """The values of the BFN options, checked when a patch is made (not at sampling time)."""
+    if options.get("first_step", "posterior") not in FIRST_STEP_CHOICES:
+        raise SamplerValueError(f"option first_step must be one of {FIRST_STEP_CHOICES}, "
+                                f"got {options['first_step']!r}")
+    if not isinstance(options.get("clamp_sender", True), bool):
+        raise SamplerValueError(f"option clamp_sender must be true or false, got {options['clamp_sender']!r}")
+    if options.get("grid") is not None:
+        check_bfn_grid(options["grid"], ())
+    return options
+#: native BFN code clamps input means (and the coordinate sender sample) to +-CLAMP
+CLAMP = 10.0
 
 
 # ----------------------------------------------------------------------------- schedule
@@ -88,6 +99,20 @@ def bfn_schedule_float32(t: float, sigma1) -> tuple[float, float]:
     return float(g.item()), float(sig.item())
 
 
+def joint_schedule(parts: Sequence[tuple[int, Callable[[float], tuple[float, float]]]]):
+    """A state of several BFN variables side by side (coordinates, then the charge): ``parts``
+    is ``[(n_channels, schedule), ...]``; returns ``t -> (mu, sigma)`` as (1, D) float64 tensors,
+    one value per channel."""
+    def schedule(t):
+        mus, sigmas = [], []
+        for width, fn in parts:
+            mu, sigma = fn(t)
+            mus += [mu] * width
+            sigmas += [sigma] * width
+        return (torch.tensor([mus], dtype=torch.float64), torch.tensor([sigmas], dtype=torch.float64))
+    return schedule
+
+
 def as_float(x) -> float:
     if isinstance(x, torch.Tensor):
         return float(x.detach().reshape(-1)[0].item())
@@ -104,7 +129,10 @@ def uniform_grid(n_steps: int) -> list[float]:
 
 def check_bfn_grid(grid: Sequence[float], sigma1s: Sequence[float]) -> list[float]:
     """A BFN grid runs from 0 to 1 with the SNR ``mu/sigma`` strictly increasing (per variable)."""
-    g = [float(v) for v in grid]
+    try:
+        g = [float(v) for v in grid]
+    except (TypeError, ValueError):
+        raise SamplerValueError(f"option grid must be a list of BFN times, got {grid!r}") from None
     if len(g) < 2:
         raise SamplerValueError(f"a BFN time grid needs at least two points, got {g!r}")
     if g[0] != 0.0 or g[-1] != 1.0:
@@ -115,116 +143,92 @@ def check_bfn_grid(grid: Sequence[float], sigma1s: Sequence[float]) -> list[floa
     return g
 
 
-def eps_from_x0(x_t: torch.Tensor, x0_hat: torch.Tensor, mu_t: float, sigma_t: float) -> torch.Tensor:
-    """``eps_hat = (x_t - mu_t x0_hat) / sigma_t``; 0 where ``sigma_t = 0`` (the BFN prior)."""
-    if sigma_t <= 0.0:
-        return torch.zeros_like(x0_hat)
-    return (x_t - mu_t * x0_hat) / sigma_t
+def bfn_grid(options: dict, sample_steps: int, sigma1s: Sequence[float]) -> list[float]:
+    """The grid of a patched BFN loop: option ``grid``, else ``sample_steps`` uniform steps."""
+    if options.get("grid") is not None:
+        return check_bfn_grid(options["grid"], sigma1s)
+    return uniform_grid(sample_steps)
 
 
-def predict_eps_from_x0(x_t, x0_hat, t: float, sigma1: float) -> torch.Tensor:
-    mu_t, sigma_t = bfn_schedule(t, sigma1)
-    return eps_from_x0(x_t, x0_hat, mu_t, sigma_t)
+def refuse_edm_variance(sampler: Sampler) -> None:
+    if sampler.var == "unigem_accurate":
+        raise SamplerValueError(
+            "var='unigem_accurate' is UniGEM's polynomial_2 (EDM schedule) approximation and is not "
+            "defined for a BFN schedule; for the authors' BFN optimal sampling use "
+            "stomax.sampler('stomax', var='unigem')")
 
 
-# ------------------------------------------------------------------------------- noise
+# -------------------------------------------------------------------------- policies
 
-class FlatNoise:
-    """Noise for a flat ``(n_nodes, D)`` layout with ``segment_ids`` (molecule of each node).
-
-    ``rng="global"``: ``torch.randn`` on the global RNG in the caller's order (upstream order).
-    ``rng="per_molecule"``: molecule ``first_index + k`` (the k-th segment) has its own generator
-    seeded from ``(seed, index)``; it draws only its own atoms, so a molecule's sample does not
-    depend on the batch it is in.
-    """
-
-    def __init__(self, sampler: Sampler, segment_ids: torch.Tensor | None, n_nodes: int,
-                 first_index: int = 0):
-        self.mode = sampler.rng
-        self.segment_ids = segment_ids
-        self.n_nodes = n_nodes
-        self.generators = None
-        if self.mode == "per_molecule":
-            seg = (segment_ids if segment_ids is not None else torch.zeros(n_nodes, dtype=torch.long)).cpu()
-            n_mol = int(seg.max().item()) + 1 if seg.numel() else 0
-            self.rows = [torch.nonzero(seg == k).flatten() for k in range(n_mol)]
-            self.generators = []
-            for k in range(n_mol):
-                g = torch.Generator(device="cpu")
-                g.manual_seed(molecule_seed(sampler.seed or 0, first_index + k))
-                self.generators.append(g)
-
-    def __call__(self, like: torch.Tensor) -> torch.Tensor:
-        if self.generators is None:
-            return torch.randn(like.shape, dtype=like.dtype, device=like.device)
-        out = torch.zeros(like.shape, dtype=like.dtype)
-        for g, rows in zip(self.generators, self.rows):
-            if len(rows):
-                out[rows] = torch.randn((len(rows), *like.shape[1:]), generator=g, dtype=like.dtype)
-        return out.to(like.device)
-
-
-# -------------------------------------------------------------------------------- steps
-
-def first_step_sampler(sampler: Sampler, is_first: bool, mu_t: float, sigma_t: float, mu_s: float,
-                       sigma_s: float, policy: str) -> Sampler:
-    """The sampler used for a step (the t = 0 trap, see the module docstring): on the first step
-    out of the all-zero prior, a sampler whose variance there is 0 is replaced by Markov +
-    posterior (``policy="posterior"``), or kept with a warning (``policy="family"``)."""
-    if policy not in FIRST_STEP_CHOICES:
-        raise SamplerValueError(f"option first_step must be one of {FIRST_STEP_CHOICES}, got {policy!r}")
-    if not is_first or sampler.native:
-        return sampler
-    _, var = sampler.coefficients(mu_t, sigma_t, mu_s, sigma_s)
-    if float(var) > 0.0:
-        return sampler
-    if policy == "posterior":
-        return make_markov(var="posterior", temperature=sampler.temperature, rng=sampler.rng,
-                           seed=sampler.seed)
-    warnings.warn(
-        f"sampler {sampler.label()} with first_step='family' adds no noise on the first step out of "
-        "the all-zero BFN prior, where an equivariant network predicts x0_hat = 0: the sample "
-        "stays at the origin" + (" for every step (DDIM never moves)" if sampler.mean == "ddim" else
-                                 " for one step") + ". Use first_step='posterior' (the default).",
-        StomaxWarning, stacklevel=3)
-    return sampler
-
-
-def family_update(sampler: Sampler, x_t: torch.Tensor, x0_hat: torch.Tensor, t: float, s: float,
-                  mu_t: float, sigma_t: float, mu_s: float, sigma_s: float, z: torch.Tensor,
-                  *, project: Callable[[torch.Tensor], torch.Tensor] | None = None,
-                  clamp_sender: float | None = None) -> torch.Tensor:
-    """One family step of one BFN variable through the ``step`` hook (x0-form).
-
-    ``z`` is the raw standard-normal draw.  ``project`` maps a tensor to the zero-CoM subspace
-    (coordinates; ``None`` for charges).  ``clamp_sender``: reproduce the native BFN sender clamp
-    -- the sender sample ``y = x0_hat + (sqrt(var) / w) z`` (``w`` the x0 weight of the mean, so
-    that ``x_s = (gamma/sigma_t) x_t + w y``) is clamped to ``+-clamp_sender`` and projected,
-    and the step is taken with the noise that gives that ``y``.  Without the clamp firing this
-    is the same as projecting ``z``.
-    """
-    eps_hat = eps_from_x0(x_t, x0_hat, mu_t, sigma_t)
-    noise = None
-    if clamp_sender is not None:
-        gamma, var = (float(v) for v in sampler.coefficients(mu_t, sigma_t, mu_s, sigma_s))
-        w = mu_s - (gamma * mu_t / sigma_t if sigma_t > 0.0 else 0.0)
-        if var > 0.0 and w > 0.0:
-            c = math.sqrt(var) / w
-            y = torch.clamp(x0_hat + c * z, min=-clamp_sender, max=clamp_sender)
-            if project is not None:
-                y = project(y)
-            noise = (y - x0_hat) / c
-    if noise is None:
-        noise = project(z) if project is not None else z
-    state = StepState(x_t=x_t, node_mask=None, n_com_dims=0, x0_hat=x0_hat, t=t, s=s)
-    return reverse_step(state, eps_hat, Coefficients(mu_t, sigma_t, mu_s, sigma_s), noise, sampler)
-
-
-def resolve_first_step(options: dict) -> str:
+def first_step_rule(options: dict) -> Callable[[Sampler, Coefficients], Sampler]:
+    """The loop's ``first_step`` policy (the t = 0 trap, see the module docstring): on the first
+    step out of the all-zero prior, a sampler whose variance there is 0 on every channel is
+    replaced by Markov + posterior (option ``first_step="posterior"``, the default), or kept
+    with a warning (``"family"``).  ``default`` is never changed."""
     policy = options.get("first_step", "posterior")
     if policy not in FIRST_STEP_CHOICES:
         raise SamplerValueError(f"option first_step must be one of {FIRST_STEP_CHOICES}, got {policy!r}")
-    return policy
+
+    def rule(sampler: Sampler, c: Coefficients) -> Sampler:
+        if sampler.native or not hasattr(sampler, "coefficients"):
+            return sampler
+        _, var = sampler.coefficients(c.mu_t, c.sigma_t, c.mu_s, c.sigma_s)
+        if bool((var > 0.0).any()):
+            return sampler
+        if policy == "posterior":
+            return make_markov(var="posterior", temperature=sampler.temperature)
+        warnings.warn(
+            f"sampler {sampler.label()} with first_step='family' adds no noise on the first step out of "
+            "the all-zero BFN prior, where an equivariant network predicts x0_hat = 0: the sample "
+            "stays at the origin" + (" for every step (DDIM never moves)" if sampler.mean == "ddim" else
+                                     " for one step") + ". Use first_step='posterior' (the default).",
+            StomaxWarning, stacklevel=4)
+        return sampler
+    return rule
+
+
+def clamp_sender(project: Callable[[torch.Tensor], torch.Tensor], n_coords: int = 3):
+    """The loop's ``shape_noise`` for a BFN state whose first ``n_coords`` channels are
+    coordinates: native's clamp of the coordinate sender sample.  The sender sample ``y =
+    x0_hat + (sqrt(var) / w) z`` (``w`` the x0 weight of the step's mean, so that ``x_s =
+    (gamma / sigma_t) x_t + w y``) is clamped to +-10 and projected, and the step is taken with
+    the noise that gives that ``y``; without the clamp firing that is the projected ``z``.
+    """
+    def shape(z, x0_hat, c: Coefficients, sampler: Sampler):
+        zc, rest = z[..., :n_coords], z[..., n_coords:]
+        mu_t, sigma_t, mu_s, sigma_s = (float(v.reshape(-1)[0]) if isinstance(v, torch.Tensor) else float(v)
+                                        for v in (c.mu_t, c.sigma_t, c.mu_s, c.sigma_s))
+        gamma, var = (float(v) for v in sampler.coefficients(mu_t, sigma_t, mu_s, sigma_s))
+        w = mu_s - (gamma * mu_t / sigma_t if sigma_t > 0.0 else 0.0)
+        if var > 0.0 and w > 0.0:
+            x0 = x0_hat[..., :n_coords]
+            scale = math.sqrt(var) / w
+            y = project(torch.clamp(x0 + scale * zc, min=-CLAMP, max=CLAMP))
+            zc = (y - x0) / scale
+        else:
+            zc = project(zc)
+        return torch.cat([zc, rest], dim=-1) if rest.shape[-1] else zc
+    return shape
+
+
+def project_noise(project: Callable[[torch.Tensor], torch.Tensor], n_coords: int = 3):
+    """The loop's ``shape_noise`` without the clamp: project the coordinate channels of ``z``."""
+    def shape(z, x0_hat, c, sampler):
+        zc, rest = project(z[..., :n_coords]), z[..., n_coords:]
+        return torch.cat([zc, rest], dim=-1) if rest.shape[-1] else zc
+    return shape
+
+
+def split_noise(source: Callable[[torch.Tensor], torch.Tensor], widths: Sequence[int]):
+    """The loop's ``noise`` for a joint state: one draw per variable, in order (coordinates,
+    then charge: the upstream RNG order), joined along the channels."""
+    def noise(like: torch.Tensor) -> torch.Tensor:
+        parts, at = [], 0
+        for w in widths:
+            parts.append(source(like[..., at:at + w]))
+            at += w
+        return torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
+    return noise
 
 
 def warn_if_collapsed(coords: torch.Tensor, sampler: Sampler) -> None:
@@ -233,139 +237,3 @@ def warn_if_collapsed(coords: torch.Tensor, sampler: Sampler) -> None:
         warnings.warn(f"sampler {sampler.label()}: every atom of the sample is at the origin "
                       "(a deterministic start from the all-zero BFN prior never moves); use "
                       "first_step='posterior'", StomaxWarning, stacklevel=3)
-
-
-# ----------------------------------------------------------------- CPU / import stand-ins
-
-def _scatter(src, index, dim=0, out=None, dim_size=None, reduce="sum"):
-    """Pure-torch ``torch_scatter.scatter`` (sum / add / mean / max / min / mul)."""
-    if dim < 0:
-        dim = src.dim() + dim
-    if index.dim() != src.dim():
-        shape = [1] * src.dim()
-        shape[dim] = -1
-        index = index.view(shape).expand_as(src)
-    if dim_size is None:
-        dim_size = int(index.max().item()) + 1 if index.numel() else 0
-    size = list(src.shape)
-    size[dim] = dim_size
-    red = {"add": "sum", "sum": "sum", "mean": "mean", "max": "amax", "min": "amin", "mul": "prod"}[reduce]
-    base = torch.zeros(size, dtype=src.dtype, device=src.device) if out is None else out
-    return base.scatter_reduce(dim, index, src, reduce=red, include_self=out is not None)
-
-
-def _scatter_sum(src, index, dim=-1, out=None, dim_size=None):
-    return _scatter(src, index, dim, out, dim_size, "sum")
-
-
-def _scatter_mean(src, index, dim=-1, out=None, dim_size=None):
-    return _scatter(src, index, dim, out, dim_size, "mean")
-
-
-def _scatter_max(src, index, dim=-1, out=None, dim_size=None):
-    return _scatter(src, index, dim, out, dim_size, "max"), None
-
-
-def _scatter_min(src, index, dim=-1, out=None, dim_size=None):
-    return _scatter(src, index, dim, out, dim_size, "min"), None
-
-
-def install_torch_scatter_standin() -> bool:
-    """Insert a pure-torch ``torch_scatter`` into ``sys.modules`` if the real one is missing.
-
-    Returns True if the stand-in was installed.  It implements ``scatter``, ``scatter_add``,
-    ``scatter_sum``, ``scatter_mean``, ``scatter_max``, ``scatter_min`` (the max/min ``argmax``
-    output is ``None``) with ``torch.Tensor.scatter_reduce``: enough for the GeoBFN / UniGEM
-    sampling paths.  For training or anything else install the real package:
-    ``pip install torch_scatter -f https://data.pyg.org/whl/torch-<version>+<cpu|cuXXX>.html``.
-    """
-    import importlib.util
-    import sys
-    import types
-
-    if "torch_scatter" in sys.modules:
-        return False
-    try:
-        if importlib.util.find_spec("torch_scatter") is not None:
-            import torch_scatter  # noqa: F401  (the real package imports: nothing to do)
-            return False
-    except Exception:  # noqa: BLE001 - a broken real install is replaced by the stand-in
-        sys.modules.pop("torch_scatter", None)
-    import importlib.machinery
-
-    mod = types.ModuleType("torch_scatter")
-    mod.__spec__ = importlib.machinery.ModuleSpec("torch_scatter", None)
-    mod.__doc__ = "stomax pure-torch stand-in for torch_scatter (sampling only; install the real package)"
-    mod.__stomax_standin__ = True
-    mod.scatter = _scatter
-    mod.scatter_add = _scatter_sum
-    mod.scatter_sum = _scatter_sum
-    mod.scatter_mean = _scatter_mean
-    mod.scatter_max = _scatter_max
-    mod.scatter_min = _scatter_min
-    sys.modules["torch_scatter"] = mod
-    warnings.warn("torch_scatter is not installed: stomax uses a pure-torch stand-in for the "
-                  "sampling path (install torch_scatter for training / full speed)", StomaxWarning,
-                  stacklevel=2)
-    return True
-
-
-_TORCH_LOAD_WRAPPED = False
-
-
-def relax_torch_load() -> None:
-    """Upstream calls ``torch.load(path)`` on Lightning checkpoints that pickle a config object:
-    torch >= 2.6 refuses them (``weights_only=True`` by default) and CUDA tensors fail to load on
-    a CPU-only machine.  Inside a patched upstream process, ``torch.load`` defaults to
-    ``weights_only=False`` (only load checkpoints you trust) and, without CUDA,
-    ``map_location="cpu"``; explicit arguments win."""
-    global _TORCH_LOAD_WRAPPED
-    if _TORCH_LOAD_WRAPPED:
-        return
-    original = torch.load
-
-    def load(f, *args, **kwargs):
-        kwargs.setdefault("weights_only", False)
-        if not torch.cuda.is_available() and len(args) == 0:
-            kwargs.setdefault("map_location", "cpu")
-        return original(f, *args, **kwargs)
-
-    load.__wrapped__ = original
-    torch.load = load
-    _TORCH_LOAD_WRAPPED = True
-
-
-@contextlib.contextmanager
-def cuda_linspace_on_cpu():
-    """Without CUDA: ``torch.linspace(..., device="cuda...")`` (hard-coded in GeoBFN's
-    ``bfn4MolEGNN.__init__`` and UniGEM's ``gaussian_basis``) builds on the CPU for the length of
-    the block.  A no-op when CUDA is available."""
-    if torch.cuda.is_available() or getattr(torch.linspace, "__stomax_cpu__", False):
-        yield
-        return
-    original = torch.linspace
-
-    def linspace(*args, **kwargs):
-        if "device" in kwargs:
-            kwargs["device"] = cuda_to_cpu(kwargs["device"])
-        return original(*args, **kwargs)
-
-    linspace.__stomax_cpu__ = True
-    torch.linspace = linspace
-    try:
-        yield
-    finally:
-        torch.linspace = original
-
-
-def cuda_to_cpu(device):
-    """``device`` with any CUDA device replaced by ``"cpu"`` when CUDA is unavailable."""
-    if torch.cuda.is_available() or device is None:
-        return device
-    if isinstance(device, torch.device):
-        return torch.device("cpu") if device.type == "cuda" else device
-    if isinstance(device, str) and device.startswith("cuda"):
-        return "cpu"
-    if isinstance(device, int):
-        return "cpu"
-    return device

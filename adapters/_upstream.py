@@ -1,31 +1,44 @@
-"""Helpers shared by the adapters that run upstream code (EDM, UniGEM, GeoBFN).
+"""What the adapters that run upstream code (EDM, UniGEM, GeoBFN) share: importing a checkout,
+and the compatibility shims, each a context manager that restores what it changed.
 
 * :func:`import_checkout` imports modules from an upstream checkout.  EDM and UniGEM are forks
   with the same top-level package names (``equivariant_diffusion``, ``egnn``, ``qm9``,
   ``configs``, ``utils``), so importing one after the other first evicts the other's modules
   from ``sys.modules`` (objects already built keep working; only fresh imports change).
-* :func:`install_stubs` makes UniGEM importable where its compiled dependencies are missing
-  (see the docstring: the stubs are import-only and never shadow a real installation).
-* :func:`git_commit`, :func:`sha256_file`: what a benchmark manifest records.
+* :func:`stand_ins`: import-only stand-ins for compiled dependencies that are not installed
+  (a working pure-torch ``torch_scatter``), removed from ``sys.modules`` on exit.
+* :func:`cuda_on_cpu`: without CUDA, ``torch.linspace(device="cuda:0")`` (hard-coded in GeoBFN
+  and UniGEM) builds on the CPU.
+* :func:`trusted_torch_load`: ``torch.load`` defaults to ``weights_only=False`` (Lightning
+  checkpoints pickle their config; trusted files only) and, without CUDA, ``map_location="cpu"``.
+* :func:`matplotlib_compat`: ``Axes3D.w_xaxis`` (removed in matplotlib 3.8, used by GeoBFN's
+  plotting) aliased to ``xaxis``.
 
 Nothing here copies upstream code; the checkouts are only imported and run.
 """
 from __future__ import annotations
 
-import hashlib
+import contextlib
 import importlib
+import importlib.machinery
 import importlib.util
+import logging
 import subprocess
 import sys
 import types
+import warnings
 from pathlib import Path
-from typing import Iterable
+from typing import Callable, Iterable, Iterator
+
+import torch
+
+from stomax.errors import AdapterError, StomaxWarning
 
 #: top-level names an EDM-family checkout puts on ``sys.path``
 CHECKOUT_TOPLEVEL = ("equivariant_diffusion", "egnn", "qm9", "configs", "utils", "core")
 
-#: modules that :func:`install_stubs` may provide (only when the real one is not installed)
-STUBBED = ("torch_scatter", "torch_sparse", "torch_cluster", "torch_geometric", "ase")
+#: modules :func:`stand_ins` may provide (only when the real one is not installed)
+STAND_INS = ("torch_scatter", "torch_sparse", "torch_cluster", "torch_geometric", "ase", "torchdiffeq", "absl")
 
 
 # ------------------------------------------------------------------------------ imports
@@ -85,7 +98,7 @@ def forget_checkout(checkout) -> None:
     importlib.invalidate_caches()
 
 
-# ------------------------------------------------------------------------------ stubs
+# ---------------------------------------------------------------------------- stand-ins
 
 def missing_module(name: str) -> bool:
     """True when ``name`` is neither imported nor importable (a stand-in may take its place)."""
@@ -97,91 +110,64 @@ def missing_module(name: str) -> bool:
         return True
 
 
-def _unavailable(what: str):
+def _unavailable(what: str) -> Callable:
     def fn(*args, **kwargs):
-        raise ImportError(f"{what} is a stomax import-only stub (the real package is not installed); "
-                          f"this code path of the upstream model needs the real package")
+        raise AdapterError(f"{what} is a stomax import-only stand-in (the real package is not "
+                           "installed); this code path of the upstream model needs the real package")
     fn.__name__ = what.rsplit(".", 1)[-1]
     return fn
 
 
-def _scatter(src, index, dim=-1, out=None, dim_size=None, reduce="sum"):
-    """torch-only ``torch_scatter.scatter`` (sum / add / mean / max / min) -- enough for the
-    UniGEM sampling path (property heads pool atoms per molecule)."""
-    import torch
-
+def scatter(src, index, dim=-1, out=None, dim_size=None, reduce="sum"):
+    """Pure-torch ``torch_scatter.scatter`` (sum / add / mean / max / min / mul) -- enough for
+    the GeoBFN and UniGEM sampling paths."""
     dim = dim if dim >= 0 else src.dim() + dim
-    if dim_size is None:
-        dim_size = int(index.max().item()) + 1 if index.numel() else 0
-    idx = index
-    if idx.dim() == 1 and src.dim() > 1:
+    if index.dim() != src.dim():
         shape = [1] * src.dim()
         shape[dim] = -1
-        idx = idx.view(shape).expand_as(src)
+        index = index.view(shape).expand_as(src)
+    if dim_size is None:
+        dim_size = int(index.max().item()) + 1 if index.numel() else 0
     size = list(src.shape)
     size[dim] = dim_size
-    red = {"sum": "sum", "add": "sum", "mean": "mean", "max": "amax", "min": "amin"}[reduce]
-    base = torch.zeros(size, dtype=src.dtype, device=src.device)
-    res = base.scatter_reduce(dim, idx, src, reduce=red, include_self=False)
-    if out is not None:
-        out.copy_(res)
-        return out
-    return res
+    red = {"add": "sum", "sum": "sum", "mean": "mean", "max": "amax", "min": "amin", "mul": "prod"}[reduce]
+    base = torch.zeros(size, dtype=src.dtype, device=src.device) if out is None else out
+    return base.scatter_reduce(dim, index, src, reduce=red, include_self=out is not None)
 
 
-def install_stubs() -> list[str]:
-    """Insert import-only stand-ins for UniGEM's compiled dependencies that are not installed.
+def _scatter_reduce(reduce: str, with_arg: bool = False):
+    def fn(src, index, dim=-1, out=None, dim_size=None):
+        res = scatter(src, index, dim, out, dim_size, reduce)
+        return (res, None) if with_arg else res
+    fn.__name__ = f"scatter_{reduce}"
+    return fn
 
-    UniGEM's ``egnn`` package imports ``torch_scatter``, ``torch_sparse``, ``torch_cluster``,
-    ``torch_geometric`` and ``ase`` at module level although its default sampling path (EGNN /
-    DGAP dynamics) needs none of them beyond a per-molecule ``scatter``.  For each module that
-    is genuinely missing (``importlib.util.find_spec`` finds nothing), a stub goes into
-    ``sys.modules``: ``torch_scatter.scatter / scatter_add / scatter_mean`` are implemented
-    with ``torch.Tensor.scatter_reduce``; everything else (``torch_geometric.nn.MessagePassing``,
-    ``torch_sparse.SparseTensor``, ``torch_cluster.radius_graph``, ...) only exists so class
-    definitions import, and raises ``ImportError`` when used.  A real installation is never
-    shadowed.  Returns the names stubbed by this call.
-    """
-    import torch
 
-    done: list[str] = []
+def _module(name: str, **attrs) -> types.ModuleType:
+    mod = types.ModuleType(name)
+    mod.__spec__ = importlib.machinery.ModuleSpec(name, None)  # find_spec() must not fail on it
+    mod.__doc__ = "stomax import-only stand-in (see stomax_adapters._upstream.stand_ins)"
+    mod.__stomax_standin__ = True
+    for k, v in attrs.items():
+        setattr(mod, k, v)
+    return mod
 
-    def mod(name: str) -> types.ModuleType:
-        import importlib.machinery
 
-        m = types.ModuleType(name)
-        m.__spec__ = importlib.machinery.ModuleSpec(name, None)  # find_spec() must not fail on it
-        m.__stomax_stub__ = True
-        m.__doc__ = "stomax import-only stub (see stomax_adapters._upstream.install_stubs)"
-        sys.modules[name] = m
-        return m
-
-    if missing_module("torch_scatter"):
-        m = mod("torch_scatter")
-        m.scatter = _scatter
-        m.scatter_add = lambda src, index, dim=-1, out=None, dim_size=None: _scatter(src, index, dim, out, dim_size, "sum")
-        m.scatter_mean = lambda src, index, dim=-1, out=None, dim_size=None: _scatter(src, index, dim, out, dim_size, "mean")
-        m.scatter_max = _unavailable("torch_scatter.scatter_max")
-        done.append("torch_scatter")
-    if missing_module("torch_sparse"):
-        m = mod("torch_sparse")
-
-        class SparseTensor:  # noqa: D401 - stub
+def _stand_in_modules(name: str) -> dict[str, types.ModuleType]:
+    """The modules standing in for the package ``name``."""
+    if name == "torch_scatter":
+        return {name: _module(name, scatter=scatter, scatter_add=_scatter_reduce("sum"),
+                              scatter_sum=_scatter_reduce("sum"), scatter_mean=_scatter_reduce("mean"),
+                              scatter_max=_scatter_reduce("max", True), scatter_min=_scatter_reduce("min", True))}
+    if name == "torch_sparse":
+        class SparseTensor:
             def __init__(self, *a, **k):
                 _unavailable("torch_sparse.SparseTensor")()
-
-        m.SparseTensor = SparseTensor
-        done.append("torch_sparse")
-    if missing_module("torch_cluster"):
-        m = mod("torch_cluster")
-        m.radius_graph = _unavailable("torch_cluster.radius_graph")
-        m.knn_graph = _unavailable("torch_cluster.knn_graph")
-        done.append("torch_cluster")
-    if missing_module("torch_geometric"):
-        g = mod("torch_geometric")
-        nn_ = mod("torch_geometric.nn")
-        inits = mod("torch_geometric.nn.inits")
-
+        return {name: _module(name, SparseTensor=SparseTensor)}
+    if name == "torch_cluster":
+        return {name: _module(name, radius_graph=_unavailable("torch_cluster.radius_graph"),
+                              knn_graph=_unavailable("torch_cluster.knn_graph"))}
+    if name == "torch_geometric":
         class MessagePassing(torch.nn.Module):
             def __init__(self, *a, **k):
                 super().__init__()
@@ -189,108 +175,147 @@ def install_stubs() -> list[str]:
             def propagate(self, *a, **k):
                 _unavailable("torch_geometric.nn.MessagePassing.propagate")()
 
-        nn_.MessagePassing = MessagePassing
-        inits.glorot_orthogonal = _unavailable("torch_geometric.nn.inits.glorot_orthogonal")
-        nn_.inits = inits
-        g.nn = nn_
-        done.append("torch_geometric")
-    if missing_module("ase"):
-        a = mod("ase")
-        data = mod("ase.data")
+        inits = _module("torch_geometric.nn.inits",
+                        glorot_orthogonal=_unavailable("torch_geometric.nn.inits.glorot_orthogonal"))
+        nn_ = _module("torch_geometric.nn", MessagePassing=MessagePassing, inits=inits)
+        return {name: _module(name, nn=nn_), "torch_geometric.nn": nn_, "torch_geometric.nn.inits": inits}
+    if name == "ase":
         import numpy as np
 
-        data.atomic_masses = np.ones(119)  # only read by output heads UniGEM's sampling path skips
-        a.data = data
-        done.append("ase")
-    return done
+        data = _module("ase.data", atomic_masses=np.ones(119))  # read only by heads sampling skips
+        return {name: _module(name, data=data), "ase.data": data}
+    if name == "torchdiffeq":
+        return {name: _module(name, odeint=_unavailable("torchdiffeq.odeint"))}
+    if name == "absl":
+        log = logging.getLogger("absl")
+        return {name: _module(name, logging=log), "absl.logging": log}
+    raise KeyError(name)
+
+
+_WARNED: list = []
+
+
+@contextlib.contextmanager
+def stand_ins(names: Iterable[str] = STAND_INS) -> Iterator[list[str]]:
+    """For the block: a stand-in in ``sys.modules`` for each of ``names`` that is not installed
+    (a real installation is never shadowed).  ``torch_scatter`` works (pure torch); the others
+    exist so that upstream class definitions import, and raise a clear error when used.  On
+    exit the stand-ins leave ``sys.modules`` (upstream modules imported inside keep theirs).
+    Yields the names stood in for."""
+    added: dict[str, types.ModuleType] = {}
+    done = []
+    for name in names:
+        if missing_module(name):
+            mods = _stand_in_modules(name)
+            for k, m in mods.items():
+                if k not in sys.modules:
+                    sys.modules[k] = added[k] = m
+            done.append(name)
+    if "torch_scatter" in done and not _WARNED:
+        _WARNED.append(True)  # once per process
+        warnings.warn("torch_scatter is not installed: stomax uses a pure-torch stand-in for the "
+                      "sampling path (install torch_scatter for training / full speed)", StomaxWarning,
+                      stacklevel=3)
+    try:
+        yield done
+    finally:
+        for k, m in added.items():
+            if sys.modules.get(k) is m:
+                del sys.modules[k]
+
+
+# ------------------------------------------------------------------------------ CPU / torch
+
+def cuda_to_cpu(device):
+    """``device`` with any CUDA device replaced by ``"cpu"`` when CUDA is unavailable."""
+    if torch.cuda.is_available() or device is None:
+        return device
+    if isinstance(device, torch.device):
+        return torch.device("cpu") if device.type == "cuda" else device
+    if isinstance(device, str) and device.startswith("cuda"):
+        return "cpu"
+    if isinstance(device, int):
+        return "cpu"
+    return device
+
+
+@contextlib.contextmanager
+def _replaced(owner, name: str, make: Callable[[Callable], Callable]) -> Iterator[None]:
+    """``owner.name`` replaced by ``make(original)`` for the block; nested blocks of the same
+    replacement reuse the outer one."""
+    original = getattr(owner, name)
+    if getattr(original, "__stomax_shim__", None) == make.__name__:
+        yield
+        return
+    shim = make(original)
+    shim.__stomax_shim__ = make.__name__
+    shim.__wrapped__ = original
+    setattr(owner, name, shim)
+    try:
+        yield
+    finally:
+        if getattr(owner, name) is shim:
+            setattr(owner, name, original)
+
+
+def _linspace_on_cpu(original):
+    def linspace(*args, **kwargs):
+        if "device" in kwargs:
+            kwargs["device"] = cuda_to_cpu(kwargs["device"])
+        return original(*args, **kwargs)
+    return linspace
+
+
+def cuda_on_cpu():
+    """Without CUDA: ``torch.linspace(..., device="cuda...")`` builds on the CPU for the block
+    (GeoBFN's ``bfn4MolEGNN.__init__`` and UniGEM's ``gaussian_basis``).  No-op with CUDA."""
+    if torch.cuda.is_available():
+        return contextlib.nullcontext()
+    return _replaced(torch, "linspace", _linspace_on_cpu)
+
+
+def _trusting_load(original):
+    def load(f, *args, **kwargs):
+        kwargs.setdefault("weights_only", False)
+        if not torch.cuda.is_available() and not args:
+            kwargs.setdefault("map_location", "cpu")
+        return original(f, *args, **kwargs)
+    return load
+
+
+def trusted_torch_load():
+    """For the block, ``torch.load`` defaults to ``weights_only=False`` (upstream Lightning
+    checkpoints pickle their config: load only files you trust) and, without CUDA,
+    ``map_location="cpu"``; explicit arguments win."""
+    return _replaced(torch, "load", _trusting_load)
+
+
+@contextlib.contextmanager
+def matplotlib_compat() -> Iterator[None]:
+    """``Axes3D.w_xaxis`` / ``w_yaxis`` / ``w_zaxis`` (removed in matplotlib 3.8; GeoBFN's
+    plotting uses them) as aliases of ``xaxis`` ... for the block."""
+    try:
+        from mpl_toolkits.mplot3d import Axes3D
+    except Exception:  # noqa: BLE001 - no matplotlib: nothing to alias
+        yield
+        return
+    added = [a for a in ("x", "y", "z") if not hasattr(Axes3D, f"w_{a}axis")]
+    for a in added:
+        setattr(Axes3D, f"w_{a}axis", property(lambda self, a=a: getattr(self, f"{a}axis")))
+    try:
+        yield
+    finally:
+        for a in added:
+            delattr(Axes3D, f"w_{a}axis")
 
 
 # ---------------------------------------------------------------------------- describing
 
-def sha256_file(path) -> str | None:
-    p = Path(path)
-    if not p.is_file():
-        return None
-    h = hashlib.sha256()
-    with open(p, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def git_commit(checkout) -> str | None:
+    """The checkout's ``HEAD`` commit, or None (not a git repository, no git)."""
     try:
         out = subprocess.run(["git", "-C", str(checkout), "rev-parse", "HEAD"], capture_output=True,
                              text=True, timeout=10)
     except (OSError, subprocess.SubprocessError):
         return None
     return out.stdout.strip() or None if out.returncode == 0 else None
-
-
-# ------------------------------------------------------------------ tiny random-weight models
-
-def tiny_args(flavour: str = "edm", dataset: str = "qm9", *, nf: int = 32, n_layers: int = 2,
-              timesteps: int = 1000, **overrides):
-    """An ``argparse.Namespace`` like the ``args.pickle`` EDM's / UniGEM's ``main_qm9.py`` writes
-    (their published settings: polynomial_2 schedule, precision 1e-5, l2 loss, norm [1, 4, 10],
-    EMA), shrunk to ``nf`` x ``n_layers``.  ``dataset="geom"`` gives the GEOM-Drugs settings
-    (no charges).  UniGEM: the README's DGAP model with the atom-type and property heads."""
-    import argparse
-
-    a = dict(
-        exp_name="stomax_tiny", model="egnn_dynamics", probabilistic_model="diffusion",
-        diffusion_steps=timesteps, diffusion_noise_schedule="polynomial_2", diffusion_noise_precision=1e-5,
-        diffusion_loss_type="l2", n_epochs=1, batch_size=4, lr=1e-4, brute_force=False, actnorm=True,
-        break_train_epoch=False, dp=False, condition_time=True, clip_grad=True, trace="hutch",
-        n_layers=n_layers, inv_sublayers=1, nf=nf, tanh=True, attention=True, norm_constant=1,
-        sin_embedding=False, ode_regularization=0.001, dataset=dataset, datadir="qm9/temp",
-        filter_n_atoms=None, dequantization="argmax_variational", n_report_steps=1, wandb_usr=None,
-        no_wandb=True, online=False, no_cuda=True, save_model=True, generate_epochs=1, num_workers=0,
-        test_epochs=1, data_augmentation=False, conditioning=[], resume=None, start_epoch=0,
-        ema_decay=0.9999, augment_noise=0, n_stability_samples=4, normalize_factors=[1, 4, 10],
-        remove_h=False, include_charges=(dataset == "qm9"), visualize_every_batch=1e8,
-        normalization_factor=1, aggregation_method="sum", cuda=False, context_node_nf=0, current_epoch=0,
-    )
-    if dataset == "geom":
-        a.update(filter_molecule_size=None, sequential=False)
-    if flavour == "unigem":
-        a.update(model="DGAP", property_pred=1, atom_type_pred=1, branch_layers_num=1,
-                 target_property="lumo", sep_noisy_node=1, use_prop_pred=1, prediction_threshold_t=10,
-                 freeze_gradient=False, bfn_schedule=0, bfn_str=0, optimal_sampling=0, finetune=False)
-    a.update(overrides)
-    return argparse.Namespace(**a)
-
-
-def build_model(checkout, args, *, seed: int = 0, flavour: str = "edm"):
-    """Build ``args``'s model with the checkout's own ``qm9.models.get_model`` (random weights
-    from ``torch.manual_seed(seed)``); returns ``(model, nodes_dist, dataset_info)``."""
-    import contextlib
-    import io
-
-    import torch
-
-    if flavour == "unigem":
-        install_stubs()
-    models, datasets_config = import_checkout(checkout, ["qm9.models", "configs.datasets_config"])
-    info = datasets_config.get_dataset_info(args.dataset, args.remove_h)
-    torch.manual_seed(seed)
-    with contextlib.redirect_stdout(io.StringIO()):  # upstream prints its whole schedule
-        model, nodes_dist, _ = models.get_model(args, torch.device("cpu"), info, None)
-    model.eval()
-    return model, nodes_dist, info
-
-
-def save_model_dir(model, args, out) -> Path:
-    """Write ``out/args.pickle`` + ``generative_model_ema.npy`` + ``generative_model.npy`` (torch.save
-    state dicts, the names ``eval_analyze.py`` loads)."""
-    import pickle
-
-    import torch
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    with open(out / "args.pickle", "wb") as fh:
-        pickle.dump(args, fh)
-    torch.save(model.state_dict(), out / "generative_model_ema.npy")
-    torch.save(model.state_dict(), out / "generative_model.npy")
-    return out

@@ -1,72 +1,70 @@
 """EDM adapter (``ehoogeboom/e3_diffusion_for_molecules``, ``EnVariationalDiffusion``).
 
-What is patched (in memory by :func:`stomax.use`, or on disk by ``stomax patch --repo edm``):
+Hooks: ``predict_eps`` is EDM's network ``phi`` (all channels: positions, one-hot, charges);
+``schedule`` is its ``gamma`` table (``sigma^2 = sigmoid(gamma)``, ``alpha^2 = sigmoid(-gamma)``).
 
-* ``sample_p_zs_given_zt`` -- the per-step method ``sample()`` calls for every t > 0.  The
-  replacement runs the upstream network (``phi``) and schedule (``gamma``; ``sigma^2 =
-  sigmoid(gamma)``, ``alpha^2 = sigmoid(-gamma)``), draws the step noise with the upstream
-  ``sample_combined_position_feature_noise`` at the point upstream draws it (so the global
-  torch RNG is consumed in the upstream order), and makes the step with the chosen member of
-  the family (:func:`stomax.core.reverse_step`: the ``step`` hook, masking, zero centre of
-  mass).  Positions and the feature channels ``h`` (one-hot, charges) get the same rule.
-* ``sample`` / ``sample_chain`` -- thin wrappers that leave upstream's loop in charge (node
-  masks, context conditioning, the final t = 0 decode ``sample_p_xh_given_z0``, the CoM
-  check) and only add: the adapter option ``n_steps`` (a K-step grid on the model's 1/T
-  lattice, ``stomax.grid.lattice_grid``, so the ``round(t*T)`` table lookup and the network
-  see the same t), per-molecule noise for ``rng="per_molecule"``, and the molecule counter.
+What is patched (in memory by :func:`stomax.use`, on disk by ``stomax patch --repo edm``):
 
-``sampler="default"`` (Markov mean + posterior variance) is EDM's native rule in closed form;
-with the same seed it reproduces native samples up to float round-off (the same random
-draws, a different but equivalent arithmetic: see ``tests/test_adapter_edm_integration.py``).
+* ``sample_p_zs_given_zt`` -- the per-step method ``sample()`` calls for every t > 0 -- runs
+  :func:`stomax.loop.step`: the network and schedule through the hooks, the step noise from the
+  upstream ``sample_combined_position_feature_noise`` at the point upstream draws it (so the
+  global torch RNG is consumed in the upstream order), then masking and zero centre of mass.
+  With the adapter option ``n_steps=K`` the upstream loop still visits every ``t = j/T``, and
+  the patched step takes a real step only at the K-step lattice grid points
+  (``stomax.grid.lattice_grid``), passing the others through: the schedule table and the
+  network see the same ``t``, and ``model.T`` is never touched.
+* ``sample`` / ``sample_chain`` -- leave upstream's loop in charge (node masks, context, the
+  final t = 0 decode ``sample_p_xh_given_z0``) and add only per-molecule noise for
+  ``rng="per_molecule"`` and the molecule counter.
+
+``"default"`` (Markov mean + posterior variance) is EDM's native rule in closed form; with the
+same seed it reproduces native samples up to float round-off.
 """
 from __future__ import annotations
 
+import functools
 import os
 import sys
-import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
-from stomax.adapter import Adapter, PatchPoint
-from stomax.core import StepState, reverse_step
-from stomax.errors import PatchError, SamplerValueError
+from stomax import loop
+from stomax.adapter import Adapter, LoadedModel, PatchPoint
+from stomax.errors import AdapterError, PatchError, SamplerValueError
 from stomax.grid import lattice_grid
-from stomax.hookspecs import hookimpl
-from stomax.noise import PerMoleculeNoise, as_mask
-from stomax.samplers import Coefficients
+from stomax.noise import PerMoleculeNoise, as_mask, draw_num_atoms
 
 from . import _upstream
 
 N_DIMS = 3
 
 
+@functools.lru_cache(maxsize=32)
+def _lattice(T: int, n_steps: int) -> dict[int, int]:
+    """Grid point -> its index in the descending K-step lattice grid."""
+    return {p: i for i, p in enumerate(lattice_grid(T, n_steps))}
+
+
+def batch_time(t, x_t) -> torch.Tensor:
+    """Model time ``t`` (float, (B,), (B, 1) or (B, 1, 1)) as the (B, 1) tensor EDM's network takes."""
+    if not isinstance(t, torch.Tensor) or t.numel() == 1:
+        return torch.full((x_t.size(0), 1), float(t), dtype=x_t.dtype, device=x_t.device)
+    return t.reshape(x_t.size(0), 1)
+
+
 @dataclass
-class _Run:
-    """One call of a patched ``sample`` / ``sample_chain``."""
+class EDMModel(LoadedModel):
+    """An EDM-family model loaded from ``MODEL_DIR/args.pickle`` + weights."""
 
-    model: Any
-    lattice: list[int] | None  # ascending integer timesteps on the native lattice, or None
-    T: int  # the model's native number of timesteps
-    steps: int = 0  # steps made through the family rule
-
-
-_LOCAL = threading.local()
-
-
-def _runs() -> list[_Run]:
-    if not hasattr(_LOCAL, "runs"):
-        _LOCAL.runs = []
-    return _LOCAL.runs
-
-
-def _current_run(model) -> _Run | None:
-    for run in reversed(_runs()):
-        if run.model is model:
-            return run
-    return None
+    args: Any = None
+    dataset_info: dict = field(default_factory=dict)
+    nodes_dist: Any = None
+    prop_dist: Any = None
+    sample_fn: Any = None  # the checkout's qm9.sampling.sample (what eval_analyze.py calls)
 
 
 class EDMAdapter(Adapter):
@@ -84,20 +82,25 @@ class EDMAdapter(Adapter):
     )
     checkout_markers = ("equivariant_diffusion/en_diffusion.py", "egnn/models.py", "qm9/models.py",
                         "qm9/sampling.py", "configs/datasets_config.py", "eval_analyze.py")
-    #: a method only the UniGEM fork has (same module and class name as EDM)
-    fork_marker = "sample_bfn"
     options = {
         "n_steps": "number of reverse steps K on the model's 1/T lattice (default T; K dividing T "
                    "gives the exact strided grid)",
     }
+    #: a method only the UniGEM fork has (same module and class name as EDM); False: not the fork
+    fork_marker = "sample_bfn"
+    is_fork = False
+
+    def check_options(self, options: dict) -> dict:
+        options = super().check_options(options)
+        n = options.get("n_steps")
+        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
+            raise SamplerValueError(f"option n_steps must be a whole number of steps >= 1, got {n!r}")
+        return options
 
     # ------------------------------------------------------------------ recognising
-    def _is_fork(self, cls) -> bool:
-        return hasattr(cls, self.fork_marker)
-
     def claims(self, target) -> bool:
         cls = target if isinstance(target, type) else type(target)
-        return super().claims(target) and not self._is_fork(cls)
+        return super().claims(target) and hasattr(cls, self.fork_marker) == self.is_fork
 
     def default_target(self):
         for modname, mod in list(sys.modules.items()):
@@ -112,92 +115,94 @@ class EDMAdapter(Adapter):
     def verify_checkout(self, path: Path) -> Path:
         root = super().verify_checkout(path)
         src = (root / self.module_file).read_text(encoding="utf-8", errors="replace")
-        if f"def {self.fork_marker}(" in src:
+        if not self.is_fork and f"def {self.fork_marker}(" in src:
             raise PatchError(f"{root} is a UniGEM checkout (its {self.patch_class} has "
                              f"{self.fork_marker}); use --repo unigem")
         return root
 
-    # --------------------------------------------------------------- model access
-    @staticmethod
-    def schedule_of(model, t) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(mu_t, sigma_t)`` = ``(alpha_t, sigma_t)`` of the upstream ``gamma`` at model time
-        ``t`` in [0, 1] (a float or a (B, 1) tensor), shaped like ``t`` (B, 1)."""
+    # ------------------------------------------------------------------------ hooks
+    def predict_eps(self, model, x_t, t, context):
+        """``phi`` on ``x_t`` (B, N, D); ``context``: ``node_mask``, ``edge_mask``, ``context``."""
+        return model.phi(x_t, batch_time(t, x_t), context.get("node_mask"), context.get("edge_mask"),
+                         context.get("context"))
+
+    def schedule(self, model, t):
+        """``(alpha_t, sigma_t)`` at model time ``t`` (float or tensor), shaped to broadcast
+        against (B, N, D) samples."""
         if not isinstance(t, torch.Tensor):
-            t = torch.full((1, 1), float(t))
-        if t.dim() < 2:
-            t = t.reshape(-1, 1)
+            t = torch.full((1, 1, 1), float(t))
+        elif t.dim() < 3:
+            t = t.reshape(-1, 1, 1)
         g = model.gamma(t)
         return torch.sqrt(torch.sigmoid(-g)), torch.sqrt(torch.sigmoid(g))
 
-    def network_eps(self, model, x_t, t, node_mask, edge_mask, context) -> torch.Tensor:
-        """The network's eps prediction for all channels of ``x_t`` (EDM: ``phi``)."""
-        return model.phi(x_t, t, node_mask, edge_mask, context)
-
+    # -------------------------------------------------------------------- the step
     def coords_only(self, model) -> bool:
-        """True when only coordinates are diffused (UniGEM's atom-type head)."""
+        """True when only the coordinates are diffused (UniGEM's atom-type head; EDM: never)."""
         return False
 
-    # -------------------------------------------------------------------- the step
-    @staticmethod
-    def _count(model) -> None:
-        run = _current_run(model)
-        if run is not None:
-            run.steps += 1
+    def diffused(self, model, zt) -> tuple[torch.Tensor, dict]:
+        """The part of ``zt`` the chain diffuses, and what else the network needs (EDM: all of it)."""
+        return zt, {}
 
-    def _times(self, model, s, t):
-        """Remap (s, t) of a patched ``sample`` loop running with ``model.T = K`` onto the
-        native lattice points of the K-step grid."""
-        run = _current_run(model)
-        if run is None or run.lattice is None:
+    def joined(self, model, x_s, prediction) -> torch.Tensor:
+        """``z_s`` as upstream's loop expects it, from the diffused part (EDM: itself)."""
+        return x_s
+
+    def _grid_step(self, model, active, s, t):
+        """``(s, t)`` of the real step taken at this upstream iteration, or None to pass it
+        through.  Option ``n_steps``: the iteration whose ``s`` is a point of the K-step lattice
+        grid steps there from the grid point above it, so the last iteration (s = 0) is a real
+        step, as upstream's own last one."""
+        n_steps = active.options.get("n_steps")
+        T = int(model.T)
+        if n_steps is None or int(n_steps) == T:
             return s, t
-        K = len(run.lattice) - 1
-        lat = torch.tensor(run.lattice, device=s.device)
-        i = torch.round(s * K).long().clamp(0, K - 1)
-        return lat[i] / run.T, lat[i + 1] / run.T
+        grid = _lattice(T, int(n_steps))
+        j = int(round(float(s.reshape(-1)[0]) * T))
+        k = grid.get(j)
+        if k is None or k == 0:
+            return None
+        return s, torch.full_like(t, list(grid)[k - 1]) / T
 
-    def _coefficients(self, model, s, t, like):
-        gamma_s = model.gamma(s)
-        gamma_t = model.gamma(t)
-        sigma_s = model.sigma(gamma_s, target_tensor=like)
-        sigma_t = model.sigma(gamma_t, target_tensor=like)
-        mu_s = model.alpha(gamma_s, target_tensor=like)
-        mu_t = model.alpha(gamma_t, target_tensor=like)
-        return Coefficients(mu_t, sigma_t, mu_s, sigma_s)
+    def step(self, model, active, s, t, zt, node_mask, edge_mask, context, fix_noise=False):
+        """One reverse step ``zt -> zs`` of the patched ``sample_p_zs_given_zt``."""
+        times = self._grid_step(model, active, s, t)
+        if times is None:
+            return zt
+        s, t = times
+        x, extra = self.diffused(model, zt)
+        chain = loop.Chain(
+            model, active.sampler,
+            noise=lambda like: model.sample_combined_position_feature_noise(
+                1 if fix_noise else zt.size(0), zt.size(1), node_mask),
+            context={"node_mask": node_mask, "edge_mask": edge_mask, "context": context, **extra},
+            project=loop.masked_projection(node_mask, N_DIMS))
+        x_s, pred, _ = loop.step(chain, x, model.inflate_batch_array(t, zt), model.inflate_batch_array(s, zt))
+        return self.joined(model, x_s, pred)
 
-    def family_step(self, model, sampler, s, t, zt, node_mask, edge_mask, context, fix_noise=False):
-        """One reverse step ``zt -> zs`` with ``sampler`` (EDM: all channels)."""
-        self._count(model)
-        s, t = self._times(model, s, t)
-        coeffs = self._coefficients(model, s, t, zt)
-        eps = self.network_eps(model, zt, t, node_mask, edge_mask, context)
-        noise = model.sample_combined_position_feature_noise(1 if fix_noise else zt.size(0), zt.size(1),
-                                                             node_mask)
-        state = StepState(zt, node_mask, N_DIMS, None, model.inflate_batch_array(t, zt),
-                          model.inflate_batch_array(s, zt))
-        return reverse_step(state, eps, coeffs, noise, sampler)
+    def check_step_arguments(self, model, kwargs) -> None:
+        if kwargs:
+            raise PatchError(f"stomax {self.name}: unexpected arguments to sample_p_zs_given_zt: "
+                             f"{sorted(kwargs)} (the upstream code changed)")
 
-    # -------------------------------------------------------------------- patching
     def _build_step(self, native, active):
         adapter = self
 
         def sample_p_zs_given_zt(self, s, t, zt, node_mask, edge_mask, context, fix_noise=False, **kwargs):
-            if kwargs:
-                raise PatchError(f"stomax {adapter.name}: unexpected arguments to sample_p_zs_given_zt: "
-                                 f"{sorted(kwargs)}")
-            return adapter.family_step(self, active().sampler, s, t, zt, node_mask, edge_mask, context,
-                                       fix_noise)
+            adapter.check_step_arguments(self, kwargs)
+            return adapter.step(self, active(), s, t, zt, node_mask, edge_mask, context, fix_noise)
 
-        sample_p_zs_given_zt.__wrapped__ = native
         return sample_p_zs_given_zt
 
-    def _per_molecule_noise(self, model, source: PerMoleculeNoise, coords_only: bool):
+    def _per_molecule_noise(self, model, source: PerMoleculeNoise):
         in_nf = int(model.in_node_nf)
+        width = N_DIMS if self.coords_only(model) else N_DIMS + in_nf
 
         def sample_combined_position_feature_noise(n_samples, n_nodes, node_mask):
             if n_samples != len(source.generators):
                 raise SamplerValueError("rng='per_molecule' cannot be combined with fix_noise=True "
                                         "(one noise draw broadcast over the batch); use rng='global'")
-            width = N_DIMS if coords_only else N_DIMS + in_nf
             dtype = node_mask.dtype if node_mask.is_floating_point() else torch.get_default_dtype()
             like = torch.empty((n_samples, n_nodes, width), dtype=dtype, device=node_mask.device)
             z = source(like, node_mask, N_DIMS)
@@ -211,39 +216,26 @@ class EDMAdapter(Adapter):
 
         def sample(self, n_samples, n_nodes, node_mask, *args, **kwargs):
             ap = active()
-            T = int(self.T)
-            n_steps = ap.options.get("n_steps")
-            lattice = None
-            if n_steps is not None and int(n_steps) != T:
-                lattice = list(reversed(lattice_grid(T, int(n_steps))))
-            sampler = ap.sampler
             override = None
-            if sampler.rng == "per_molecule":
+            if ap.rng == "per_molecule":
                 first = ap.molecules_seen
-                source = PerMoleculeNoise(sampler.seed, range(first, first + int(n_samples)))
-                override = adapter._per_molecule_noise(self, source, adapter.coords_only(self))
-            run = _Run(self, lattice, T)
-            _runs().append(run)
+                source = PerMoleculeNoise(ap.seed, range(first, first + int(n_samples)))
+                override = adapter._per_molecule_noise(self, source)
             had_override = "sample_combined_position_feature_noise" in vars(self)
             try:
-                if lattice is not None:
-                    self.T = len(lattice) - 1
                 if override is not None:
                     self.sample_combined_position_feature_noise = override
                 out = native(self, n_samples, n_nodes, node_mask, *args, **kwargs)
             finally:
-                self.T = T
                 if override is not None and not had_override:
                     del self.sample_combined_position_feature_noise
-                _runs().remove(run)
             ap.molecules_seen += int(n_samples)
             if os.environ.get("STOMAX_VERBOSE"):
-                print(f"stomax: {adapter.name} sampled {int(n_samples)} molecules, {run.steps} steps with "
-                      f"{sampler.label()}" + (f" on a {len(lattice) - 1}-step lattice grid" if lattice else ""),
-                      file=sys.stderr)
+                n_steps = ap.options.get("n_steps") or int(self.T)
+                print(f"stomax: {adapter.name} sampled {int(n_samples)} molecules, {n_steps} steps with "
+                      f"{ap.sampler.label()}", file=sys.stderr)
             return out
 
-        sample.__wrapped__ = native
         return sample
 
     def patch_points(self, target) -> list[PatchPoint]:
@@ -259,96 +251,98 @@ class EDMAdapter(Adapter):
         return points
 
     # ------------------------------------------------------------------- benchmarking
-    def _import(self, checkout):
-        return _upstream.import_checkout(checkout, ["qm9.models", "qm9.sampling", "configs.datasets_config"])
+    def fix_args(self, args) -> None:
+        """What the upstream ``eval_analyze.py`` fills in for older ``args.pickle`` files."""
+        for key, value in (("normalization_factor", 1), ("aggregation_method", "sum")):
+            if not hasattr(args, key):
+                setattr(args, key, value)
 
-    def _fix_args(self, args) -> None:
-        # what eval_analyze.py does to old pickles
-        if not hasattr(args, "normalization_factor"):
-            args.normalization_factor = 1
-        if not hasattr(args, "aggregation_method"):
-            args.aggregation_method = "sum"
-
-    def load_model(self, model_path=None, checkout=None, device: str = "cpu"):
+    def load_model(self, model_path=None, checkout=None, device: str = "cpu") -> EDMModel:
         """Build the model with the checkout's own ``qm9.models.get_model`` from
         ``MODEL_PATH/args.pickle`` and load ``generative_model_ema.npy`` (or
         ``generative_model.npy`` when ``args.ema_decay == 0``), as ``eval_analyze.py`` does.
         ``model_path`` may also name one checkpoint file in that directory (UniGEM's
         ``--checkpoint_epoch``: ``generative_model_ema_2000.npy``)."""
-        import os
         import pickle
 
         if model_path is None:
-            raise SamplerValueError(f"adapter {self.name!r} needs the upstream model directory "
-                                    "(args.pickle + generative_model_ema.npy)")
+            raise AdapterError(f"adapter {self.name!r} needs the upstream model directory "
+                               "(args.pickle + generative_model_ema.npy)")
         checkout = checkout or os.environ.get(f"STOMAX_{self.name.upper()}_REPO")
         if checkout is None:
-            raise SamplerValueError(f"adapter {self.name!r} needs the upstream checkout "
-                                    f"(pass checkout= or set STOMAX_{self.name.upper()}_REPO)")
-        self.prepare_runtime()
-        qm9_models, qm9_sampling, datasets_config = self._import(checkout)
+            raise AdapterError(f"adapter {self.name!r} needs the upstream checkout: pass --checkout DIR "
+                               f"(Python: checkout=) or set STOMAX_{self.name.upper()}_REPO")
+        root = self.verify_checkout(Path(checkout))
         model_path = Path(model_path).expanduser()
         weights = None
         if model_path.is_file():  # a specific checkpoint, e.g. UniGEM's generative_model_ema_2000.npy
             weights, model_path = model_path, model_path.parent
+        if not (model_path / "args.pickle").is_file():
+            raise AdapterError(f"{model_path} is not an {self.name} model directory (no args.pickle)")
         with open(model_path / "args.pickle", "rb") as fh:
             args = pickle.load(fh)
-        self._fix_args(args)
+        self.fix_args(args)
         args.cuda = str(device).startswith("cuda")
         args.device = torch.device(device)
-        dataset_info = datasets_config.get_dataset_info(args.dataset, args.remove_h)
-        model, nodes_dist, prop_dist = qm9_models.get_model(args, args.device, dataset_info, None)
-        fn = "generative_model_ema.npy" if getattr(args, "ema_decay", 0) > 0 else "generative_model.npy"
-        if weights is not None:
-            fn = weights.name
-        state = torch.load(model_path / fn, map_location=args.device)
-        model.load_state_dict(state)
-        model.to(args.device)
-        model.eval()
-        model._stomax_info = {"args": args, "dataset_info": dataset_info, "nodes_dist": nodes_dist,
-                              "prop_dist": prop_dist, "sample_fn": qm9_sampling.sample,
-                              "checkpoint": model_path / fn, "checkout": Path(checkout).resolve(),
-                              "device": args.device}
-        return model
+        with self.runtime():
+            qm9_models, qm9_sampling, datasets_config = _upstream.import_checkout(
+                root, ["qm9.models", "qm9.sampling", "configs.datasets_config"])
+            dataset_info = datasets_config.get_dataset_info(args.dataset, args.remove_h)
+            module, nodes_dist, prop_dist = qm9_models.get_model(args, args.device, dataset_info, None)
+        fn = weights.name if weights is not None else (
+            "generative_model_ema.npy" if getattr(args, "ema_decay", 0) > 0 else "generative_model.npy")
+        module.load_state_dict(torch.load(model_path / fn, map_location=args.device))
+        module.to(args.device)
+        module.eval()
+        from stomax._io import sha256_file
 
-    def _node_counts(self, nodes_dist, n: int, sampler, seed: int, first: int) -> torch.Tensor:
-        if sampler.rng == "per_molecule":
+        describe = {
+            "adapter": self.name, "checkpoint": str(model_path / fn),
+            "checkpoint_sha256": sha256_file(model_path / fn), "upstream_commit": _upstream.git_commit(root),
+            "dataset": getattr(args, "dataset", None), "timesteps": int(getattr(module, "T", 0)) or None,
+            "noise_schedule": getattr(args, "diffusion_noise_schedule", None),
+            "include_charges": bool(getattr(args, "include_charges", False))}
+        return EDMModel(self, module, dataset="geom" if "geom" in str(args.dataset) else "qm9",
+                        describe=describe, args=args, dataset_info=dataset_info, nodes_dist=nodes_dist,
+                        prop_dist=prop_dist, sample_fn=qm9_sampling.sample)
+
+    def node_counts(self, model: EDMModel, n: int, rng: str, seed: int, first: int) -> torch.Tensor:
+        """Atom counts of molecules ``first .. first + n - 1``: per molecule from ``(seed, index)``,
+        or (``rng="global"``) upstream's own ``nodes_dist.sample`` on the global RNG."""
+        if rng == "per_molecule":  # TEMP-OLD-COUNTS
             from stomax.noise import molecule_seed
-
             out = []
             for i in range(first, first + n):
                 g = torch.Generator().manual_seed(molecule_seed(seed, i) ^ 0x5EED)
-                out.append(int(nodes_dist.n_nodes[torch.multinomial(nodes_dist.prob, 1, generator=g)]))
+                out.append(int(model.nodes_dist.n_nodes[torch.multinomial(model.nodes_dist.prob, 1, generator=g)]))
             return torch.tensor(out)
-        return nodes_dist.sample(n)
+        if rng == "per_molecule":
+            d = model.nodes_dist
+            return torch.from_numpy(draw_num_atoms(d.n_nodes.cpu().numpy(), d.prob.cpu().double().numpy(),
+                                                   seed, range(first, first + n)))
+        return model.nodes_dist.sample(n)
 
     def sample_molecules(self, model, n_samples: int, sampler, *, n_steps: int | None = None,
                          seed: int = 0, first_index: int = 0, batch_size: int = 100,
-                         progress=None) -> dict:
-        import numpy as np
-
+                         progress=None, rng: str = "per_molecule") -> dict:
         import stomax
 
-        info = getattr(model, "_stomax_info", None)
-        if info is None:
-            raise SamplerValueError(f"adapter {self.name!r}: load the model with load_model() first")
-        if isinstance(sampler, str):
-            sampler = stomax.sampler(sampler)
-        args, dataset_info = info["args"], info["dataset_info"]
+        model = self.loaded(model)
+        args = model.args
         if len(getattr(args, "conditioning", []) or []) > 0:
-            raise SamplerValueError("conditional EDM models are not supported by sample_molecules")
-        if sampler.rng == "global":
+            raise AdapterError("conditional EDM models are not supported by sample_molecules")
+        if rng == "global":
             torch.manual_seed(seed)
         pos, types, masks, charges = [], [], [], []
         options = {"n_steps": n_steps} if n_steps is not None else {}
         done = 0
-        with stomax.use(model, sampler, options=options) as active:
+        with stomax.use(model.module, sampler, rng=rng, seed=seed, options=options) as active:
             active.molecules_seen = first_index
             while done < n_samples:
                 bs = min(batch_size, n_samples - done)
-                nodes = self._node_counts(info["nodes_dist"], bs, sampler, seed, first_index + done)
-                out = info["sample_fn"](args, info["device"], model, dataset_info,
-                                        prop_dist=info["prop_dist"], nodesxsample=nodes)
+                nodes = self.node_counts(model, bs, rng, seed, first_index + done)
+                out = model.sample_fn(args, args.device, model.module, model.dataset_info,
+                                      prop_dist=model.prop_dist, nodesxsample=nodes)
                 one_hot, charge, x, node_mask = out[:4]
                 if isinstance(x, list):  # UniGEM with bond prediction
                     x = x[0]
@@ -361,54 +355,10 @@ class EDMAdapter(Adapter):
                 if progress is not None:
                     progress(done)
         result = {"positions": np.concatenate(pos).astype(np.float32),
-                  "atom_types": np.concatenate(types),
-                  "node_mask": np.concatenate(masks)}
+                  "atom_types": np.concatenate(types), "node_mask": np.concatenate(masks)}
         if charges:
             result["charges"] = np.concatenate(charges)
         return result
 
-    def describe_model(self, model) -> dict:
-        info = getattr(model, "_stomax_info", None) or {}
-        args = info.get("args")
-        return {
-            "adapter": self.name,
-            "checkpoint": str(info.get("checkpoint")) if info.get("checkpoint") else None,
-            "checkpoint_sha256": _upstream.sha256_file(info["checkpoint"]) if info.get("checkpoint") else None,
-            "upstream_commit": _upstream.git_commit(info["checkout"]) if info.get("checkout") else None,
-            "dataset": getattr(args, "dataset", None),
-            "timesteps": int(getattr(model, "T", 0)) or None,
-            "noise_schedule": getattr(args, "diffusion_noise_schedule", None),
-            "include_charges": bool(getattr(args, "include_charges", False)),
-        }
-
 
 ADAPTER = EDMAdapter()
-
-
-@hookimpl
-def stomax_adapters():
-    return [ADAPTER]
-
-
-@hookimpl
-def predict_eps(model, x_t, t, context):
-    """EDM's network on ``x_t`` at model time ``t``; ``context``: ``node_mask``, ``edge_mask``,
-    ``context`` (conditioning, optional)."""
-    if not ADAPTER.claims(model):
-        return None
-    return ADAPTER.network_eps(model, x_t, _batch_time(t, x_t), context.get("node_mask"),
-                               context.get("edge_mask"), context.get("context"))
-
-
-def _batch_time(t, x_t) -> torch.Tensor:
-    """Model time ``t`` (float or tensor) as the (B, 1) tensor EDM's network takes."""
-    if not isinstance(t, torch.Tensor) or t.numel() == 1:
-        return torch.full((x_t.size(0), 1), float(t), dtype=x_t.dtype, device=x_t.device)
-    return t.reshape(x_t.size(0), 1)
-
-
-@hookimpl
-def schedule(model, t):
-    if not ADAPTER.claims(model):
-        return None
-    return ADAPTER.schedule_of(model, t)

@@ -1,22 +1,20 @@
-"""Adapter plugin for stomax's embedded default model (a small EGNN diffusion model trained by
-stomax on QM9, EDM parameterisation; weights shipped in ``stomax/embedded/weights``).
+"""Adapter for stomax's embedded default model (a small EGNN diffusion model trained by stomax
+on QM9, EDM parameterisation; weights shipped in ``stomax/embedded/weights``).
 
-It answers the same hooks as any upstream adapter:
+* ``predict_eps``: ``x_t`` (B, N, 9) = [positions, one-hot / 4, charge / 10] at ``t`` in [0, 1],
+  ``context["node_mask"]`` (B, N) optional.
+* ``schedule``: ``(mu_t, sigma_t)`` of the polynomial_2 table at ``round(t T)`` (t off the 1/T
+  lattice is refused rather than silently rounded).
 
-* ``predict_eps(model, x_t, t, context)``: ``x_t`` (B, N, 9) = [positions, one-hot / 4,
-  charge / 10], ``t`` in [0, 1] (float or (B,)), ``context["node_mask"]`` (B, N) optional.
-* ``schedule(model, t)``: ``(mu_t, sigma_t)`` of the polynomial_2 table at ``round(t T)``
-  (t off the 1/T lattice is refused rather than silently rounded).
-
-``stomax.use(model, "stomax")`` patches ``model.sample`` (the model's own sampling entry point).
+``stomax.use(model, "stomax")`` patches ``model.sample`` (the model's own entry point).
 """
 from __future__ import annotations
 
 import torch
 
-from stomax.adapter import Adapter, PatchPoint
-from stomax.hookspecs import hookimpl
-from stomax.embedded.loader import EmbeddedModel, load_embedded  # noqa: F401 (re-export)
+from stomax.adapter import Adapter, LoadedModel, PatchPoint
+from stomax.embedded.loader import EmbeddedModel, load_embedded
+from stomax.errors import PatchError
 
 __all__ = ["EmbeddedAdapter", "ADAPTER", "load_embedded"]
 
@@ -24,8 +22,6 @@ __all__ = ["EmbeddedAdapter", "ADAPTER", "load_embedded"]
 class EmbeddedAdapter(Adapter):
     name = "embedded"
     summary = "stomax's own small EGNN diffusion model trained on QM9 (EDM parameterisation), shipped in the package"
-    module = "stomax.embedded.loader"
-    module_file = "stomax/embedded/loader.py"
     patch_class = "EmbeddedModel"
 
     def claims(self, target) -> bool:
@@ -35,6 +31,19 @@ class EmbeddedAdapter(Adapter):
     def default_target(self):
         return EmbeddedModel
 
+    # ------------------------------------------------------------------------ hooks
+    def predict_eps(self, model, x_t, t, context):
+        with torch.no_grad():
+            return model.predict_eps(x_t, t, (context or {}).get("node_mask"))
+
+    def schedule(self, model, t):
+        if isinstance(t, (int, float)):
+            mu, sigma = model.schedule.at(int(model.schedule.index(t)), torch.float64)
+            return float(mu), float(sigma)
+        mu, sigma = model.schedule(t)
+        return (mu.view(-1, 1, 1), sigma.view(-1, 1, 1)) if mu.dim() == 1 else (mu, sigma)
+
+    # ---------------------------------------------------------------------- patching
     def patch_points(self, target):
         def build(native, active):
             def sample(self, n_samples, sampler=None, **kwargs):
@@ -43,50 +52,23 @@ class EmbeddedAdapter(Adapter):
         return [PatchPoint(target, "sample", build)]
 
     def verify_checkout(self, path):
-        from stomax.errors import PatchError
         raise PatchError("the embedded model is part of stomax: there is no checkout to patch; "
                          "use `stomax.use(model, ...)` or `stomax bench`")
 
-    # ----------------------------------------------------------------- bench hooks
-    def load_model(self, model_path=None, checkout=None, device: str = "cpu"):
-        return load_embedded(device=device, path=model_path)
+    # ------------------------------------------------------------------ benchmarking
+    def load_model(self, model_path=None, checkout=None, device: str = "cpu") -> LoadedModel:
+        module = load_embedded(device=device, path=model_path)
+        info = module.info
+        return LoadedModel(self, module, dataset="qm9", describe={
+            "dataset": "qm9", "model": "embedded/qm9_small",
+            "checkpoint_sha256": info.get("checkpoint_sha256"), "n_params": info.get("n_params"),
+            "train_steps": info.get("steps"), "upstream_commit": None})
 
     def sample_molecules(self, model, n_samples, sampler, *, n_steps=None, seed=0, first_index=0,
-                         batch_size=100, progress=None):
+                         batch_size=100, progress=None, rng="per_molecule"):
         from stomax.embedded.sample import sample
-        return sample(model, n_samples, sampler, n_steps=n_steps, seed=seed,
+        return sample(self.module_of(model), n_samples, sampler, n_steps=n_steps, seed=seed,
                       first_index=first_index, batch_size=batch_size, progress=progress)
-
-    def describe_model(self, model):
-        info = dict(getattr(model, "info", {}) or {})
-        return {"dataset": "qm9", "model": "embedded/qm9_small",
-                "checkpoint_sha256": info.get("checkpoint_sha256"),
-                "n_params": info.get("n_params"), "train_steps": info.get("steps"),
-                "upstream_commit": None}
 
 
 ADAPTER = EmbeddedAdapter()
-
-
-@hookimpl
-def stomax_adapters():
-    return [ADAPTER]
-
-
-@hookimpl
-def predict_eps(model, x_t, t, context):
-    if not isinstance(model, EmbeddedModel):
-        return None
-    node_mask = (context or {}).get("node_mask")
-    with torch.no_grad():
-        return model.predict_eps(x_t, t, node_mask)
-
-
-@hookimpl
-def schedule(model, t):
-    if not isinstance(model, EmbeddedModel):
-        return None
-    mu, sigma = model.schedule(t)
-    if mu.dim() == 1:  # one time per molecule: broadcast against (B, N, D)
-        mu, sigma = mu.view(-1, 1, 1), sigma.view(-1, 1, 1)
-    return mu, sigma

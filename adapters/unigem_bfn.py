@@ -2,8 +2,9 @@
 ``sample_bfn_optimal_sampling`` in ``equivariant_diffusion/en_diffusion.py``).
 
 Not an adapter of its own: :class:`stomax_adapters.unigem.UniGEMAdapter` appends the points
-returned by :func:`patch_points` to its own, so ``stomax.use(model, ...)`` / ``stomax patch
---repo unigem`` cover both variants.
+returned by :func:`patch_points` to its own and answers the hooks for BFN models with
+:func:`predict` and :func:`schedule`, so ``stomax.use(model, ...)`` / ``stomax patch --repo
+unigem`` cover both variants.  Both loops run through :func:`stomax.loop.sample`.
 
 Both methods are inline loops with no per-step method, so each is replaced as a whole, keeping
 its signature ``(n_samples, n_nodes, node_mask, edge_mask, context, sample_steps=1000)`` and its
@@ -48,23 +49,25 @@ network call; without CUDA the patched methods run with that ``linspace`` on the
 """
 from __future__ import annotations
 
+import sys
+
+import numpy as np
 import torch
 
+from stomax import loop
 from stomax.adapter import PatchPoint
 from stomax.errors import PatchError, SamplerValueError
+from stomax.noise import FlatNoise
+from stomax.samplers import ChannelSplit, Coefficients, make_default
 
 from . import _bfn_common as bfn
 
-__all__ = ["patch_points", "unigem_bfn_loop", "sample_molecules", "FLAVOURS", "OPTIONS"]
+__all__ = ["patch_points", "unigem_bfn_loop", "sample_molecules", "predict", "schedule", "FLAVOURS", "OPTIONS"]
 
 FLAVOURS = ("sample_bfn", "optimal_sampling")
 OPTIONS = {**bfn.BFN_OPTIONS,
            "bfn_flavour": "UniGEM BFN loop conventions: sample_bfn (native BFN) or optimal_sampling "
                           "(the authors' --optimal_sampling 1 conventions); default: the method patched"}
-
-
-def _flat(mask_b: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    return x[mask_b]
 
 
 def _unflat(mask_b: torch.Tensor, flat: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
@@ -73,129 +76,159 @@ def _unflat(mask_b: torch.Tensor, flat: torch.Tensor, like: torch.Tensor) -> tor
     return out
 
 
-def _segment_ids(node_mask: torch.Tensor) -> torch.Tensor:
-    counts = node_mask.reshape(node_mask.shape[0], -1).sum(dim=1).round().to(torch.long)
-    return torch.repeat_interleave(torch.arange(node_mask.shape[0], device=node_mask.device), counts)
-
-
 def _charge_x0(model, k_hat):
     k_c = model.K_c.unsqueeze(-1).unsqueeze(0).to(k_hat.device)
     e_k_hat = (k_hat * k_c).sum(dim=1, keepdim=True)
     return model.K_c[(e_k_hat - k_c).abs().argmin(dim=1).to(model.K_c.device)].to(k_hat.device)
 
 
+def _widths(model) -> tuple[int, ...]:
+    """The chain's state: coordinates, plus the charge BFN without the atom-type head."""
+    return (3,) if model.atom_type_pred else (3, 1)
+
+
+def _t_net(model, t, n_samples, device):
+    t_net = torch.clamp(torch.ones((n_samples, 1)).to(device) * t, min=model.t_min)
+    return t_net, (1 - torch.pow(model.sigma1_coord, 2 * t_net)).unsqueeze(-1), \
+        (1 - torch.pow(model.sigma1_charges, 2 * t_net)).unsqueeze(-1)
+
+
 def _call_net(model, t, mu_pos_t, mu_charge_t, node_mask, edge_mask, context, g_coord, g_charge):
     """``bfn_pred``: (coord_pred flat, atom-type probabilities or None, k_hat or None)."""
     out = model.bfn_pred(t, mu_pos_t, mu_charge_t, node_mask, edge_mask, context, g_coord, g_charge)
     if model.atom_type_pred:
-        h_final_org = out[1]
         n_samples, n_nodes = mu_pos_t.shape[:2]
-        h = h_final_org.view(n_samples, n_nodes, -1)[node_mask.squeeze(2).to(torch.bool)]
+        h = out[1].view(n_samples, n_nodes, -1)[node_mask.squeeze(2).to(torch.bool)]
         return out[0], torch.softmax(h[:, :model.atom_types], dim=1), None
     return out[0], None, out[1]
 
 
+def _padded(x_flat, context):
+    """The flat chain state as upstream's padded ``(mu_pos_t, mu_charge_t)``."""
+    mask_b, like = context["mask_b"], context["like"]
+    pos = _unflat(mask_b, x_flat[:, :3], like[..., :3])
+    charge = _unflat(mask_b, x_flat[:, 3:], like[..., 3:]) if x_flat.shape[1] > 3 else context["mu_charge"]
+    return pos, charge
+
+
+def predict(model, x_t, t, context):
+    """The ``predict_eps`` hook for UniGEM BFN models: ``x_t`` is the flat state of the real
+    atoms (coordinates, plus the charge without the head); returns the x0 prediction (and the
+    head's atom-type probabilities as ``aux``).  ``context``: ``node_mask``, ``edge_mask``,
+    ``context``, ``mask_b``, ``like`` (the padded layout) and ``mu_charge`` (with the head)."""
+    node_mask = context["node_mask"]
+    t_net, g_coord, g_charge = _t_net(model, t, node_mask.shape[0], node_mask.device)
+    mu_pos, mu_charge = _padded(x_t, context)
+    coord_pred, types_pred, k_hat = _call_net(model, t_net, mu_pos, mu_charge, node_mask,
+                                              context["edge_mask"], context.get("context"), g_coord, g_charge)
+    x0 = coord_pred if types_pred is not None else torch.cat([coord_pred, _charge_x0(model, k_hat)], dim=1)
+    return loop.Prediction(x0=x0, aux=types_pred)
+
+
+def schedule(model, t):
+    """The ``schedule`` hook for UniGEM BFN models: per channel of the state (float64)."""
+    s1c, s1h = bfn.as_float(model.sigma1_coord), bfn.as_float(model.sigma1_charges)
+    parts = [(3, lambda u: bfn.bfn_schedule(u, s1c)), (1, lambda u: bfn.bfn_schedule(u, s1h))]
+    return bfn.joint_schedule(parts[:len(_widths(model))])(bfn.as_float(t))
+
+
+def _optimal_sampling_chain(model, chain: loop.Chain, flat: FlatNoise, project) -> None:
+    """The authors' ``--optimal_sampling 1`` conventions on ``chain``: coordinates with float32
+    schedule values at the clamped times ``max(t, t_min)``, the unused sender draw before each
+    coordinate draw, the new coordinates clamped to +-10 and projected, the charge (without the
+    head) updated by the native rule."""
+    s1c, s1h, t_min = model.sigma1_coord, bfn.as_float(model.sigma1_charges), float(model.t_min)
+    parts = [(3, lambda u: bfn.bfn_schedule_float32(max(u, t_min), s1c)), (1, lambda u: bfn.bfn_schedule(u, s1h))]
+    widths = _widths(model)
+    chain.schedule = bfn.joint_schedule(parts[:len(widths)])
+
+    def noise(like):
+        flat(like[:, :3])  # upstream draws the (unused) sender noise first
+        return torch.cat([flat(like[:, :3]), *([flat(like[:, 3:])] if len(widths) > 1 else [])], dim=1)
+
+    chain.noise = noise
+    chain.shape_noise = None
+    chain.project = lambda x: torch.cat([project(torch.clamp(x[:, :3], min=-bfn.CLAMP, max=bfn.CLAMP)), x[:, 3:]], 1)
+    if len(widths) > 1:
+        coords_rule, chosen = chain.first_step, chain.sampler
+        chain.sampler = ChannelSplit([(3, chosen), (1, make_default())])
+
+        def first(_, c: Coefficients):
+            cc = Coefficients(*(v[..., :3] for v in (c.mu_t, c.sigma_t, c.mu_s, c.sigma_s)))
+            return ChannelSplit([(3, coords_rule(chosen, cc)), (1, make_default())])
+        chain.first_step = first
+
+
 def unigem_bfn_loop(model, active, n_samples, n_nodes, node_mask, edge_mask, context,
                     sample_steps=1000, *, flavour="sample_bfn"):
-    sampler = active.sampler
-    options = active.options
+    """``sample_bfn`` / ``sample_bfn_optimal_sampling`` through :func:`stomax.loop.sample`."""
+    sampler, options = active.sampler, active.options
     flavour = options.get("bfn_flavour", flavour)
     if flavour not in FLAVOURS:
         raise SamplerValueError(f"option bfn_flavour must be one of {FLAVOURS}, got {flavour!r}")
-    if getattr(sampler, "var", None) == "unigem_accurate":
-        raise SamplerValueError(
-            "var='unigem_accurate' is UniGEM's polynomial_2 (EDM schedule) approximation and is not "
-            "defined for the BFN schedule; for the authors' BFN optimal sampling use "
-            "stomax.sampler('stomax', var='unigem')")
+    bfn.refuse_edm_variance(sampler)
     if getattr(model, "bfn_str", False):
         raise PatchError("stomax unigem_bfn: the bfn_str variant (sample_bfn_str) is not supported")
     dev = node_mask.device
-    s1_coord = bfn.as_float(model.sigma1_coord)
-    s1_charge = bfn.as_float(model.sigma1_charges)
-    if options.get("grid") is not None:
-        grid = bfn.check_bfn_grid(options["grid"], (s1_coord, s1_charge))
-    else:
-        grid = bfn.uniform_grid(sample_steps)
-    first_step = bfn.resolve_first_step(options)
-    clamp_sender = 10.0 if options.get("clamp_sender", sampler.native) else None
-    t_min = float(model.t_min)
+    grid = bfn.bfn_grid(options, sample_steps, (bfn.as_float(model.sigma1_coord), bfn.as_float(model.sigma1_charges)))
     mask_b = node_mask.squeeze(2).to(torch.bool)
-    segment_ids = _segment_ids(node_mask)
-    n_mol = int(node_mask.shape[0])
-    noise = bfn.FlatNoise(sampler, segment_ids, int(segment_ids.numel()), first_index=active.molecules_seen)
+    counts = node_mask.reshape(node_mask.shape[0], -1).sum(dim=1).round().to(torch.long)
+    segment_ids = torch.repeat_interleave(torch.arange(node_mask.shape[0], device=dev), counts)
+    widths = _widths(model)
 
     def project(x):
         return model.zero_center_of_mass(x, segment_ids)
 
-    mu_pos_t = torch.zeros((n_samples, n_nodes, 3)).to(dev)
-    mu_charge_t = torch.zeros((n_samples, n_nodes, 1)).to(dev)
-    theta_traj = []
-    t_net = None
-    g_coord = g_charge = None
-    for i, (t, s) in enumerate(zip(grid[:-1], grid[1:])):
-        t_net = torch.clamp(torch.ones((n_samples, 1)).to(dev) * t, min=model.t_min)
-        g_coord = (1 - torch.pow(model.sigma1_coord, 2 * t_net)).unsqueeze(-1)
-        g_charge = (1 - torch.pow(model.sigma1_charges, 2 * t_net)).unsqueeze(-1)
-        mu_charge_t = torch.clamp(mu_charge_t, min=-10, max=10) * node_mask
-        mu_pos_t = torch.clamp(mu_pos_t, min=-10, max=10) * node_mask
-        mu_pos_t = _remove_mean_with_mask(mu_pos_t, node_mask, model)
-        coord_pred, types_pred, k_hat = _call_net(model, t_net, mu_pos_t, mu_charge_t, node_mask,
-                                                  edge_mask, context, g_coord, g_charge)
-        x_t = _flat(mask_b, mu_pos_t)
-        if flavour == "optimal_sampling":  # the authors' conventions: clamped times, float32 schedule
-            tc, sc = max(t, t_min), max(s, t_min)
-            c = (*bfn.bfn_schedule_float32(tc, model.sigma1_coord),
-                 *bfn.bfn_schedule_float32(sc, model.sigma1_coord))
-        else:
-            tc, sc = t, s
-            c = (*bfn.bfn_schedule(tc, s1_coord), *bfn.bfn_schedule(sc, s1_coord))
-        step_sampler = bfn.first_step_sampler(sampler, i == 0, *c, first_step)
-        if flavour == "optimal_sampling":
-            noise(coord_pred)  # upstream draws the (unused) sender noise first
-            z = noise(coord_pred)
-            x_s = bfn.family_update(step_sampler, x_t, coord_pred, tc, sc, *c, z, project=None)
-            x_s = project(torch.clamp(x_s, min=-10, max=10))
-        else:
-            z = noise(coord_pred)
-            x_s = bfn.family_update(step_sampler, x_t, coord_pred, tc, sc, *c, z, project=project,
-                                    clamp_sender=clamp_sender)
-        mu_pos_t = _unflat(mask_b, x_s, mu_pos_t)
-        if types_pred is None:
-            charge_x0 = _charge_x0(model, k_hat)
-            theta_traj.append((coord_pred, charge_x0))
-            h = (*bfn.bfn_schedule(t, s1_charge), *bfn.bfn_schedule(s, s1_charge))
-            if flavour == "optimal_sampling":  # the authors keep the native charge update
-                from stomax.samplers import make_default
-                charge_sampler = make_default(rng=sampler.rng, seed=sampler.seed)
-            else:
-                charge_sampler = bfn.first_step_sampler(sampler, i == 0, *h, first_step)
-            z = noise(charge_x0)
-            h_s = bfn.family_update(charge_sampler, _flat(mask_b, mu_charge_t), charge_x0, t, s, *h, z)
-            mu_charge_t = _unflat(mask_b, h_s, mu_charge_t)
-        else:
-            theta_traj.append((x_s if flavour == "optimal_sampling" else coord_pred, types_pred))
+    like = torch.zeros((n_samples, n_nodes, sum(widths))).to(dev)
+    mu_charge = torch.zeros((n_samples, n_nodes, 1)).to(dev)  # with the head: never updated
 
-    mu_charge_t = torch.clamp(mu_charge_t, min=-10, max=10)
-    mu_pos_t = torch.clamp(mu_pos_t, min=-10, max=10)
+    def before_step(x):
+        pos, charge = _padded(x, ctx)
+        pos = _remove_mean_with_mask(torch.clamp(pos, min=-bfn.CLAMP, max=bfn.CLAMP) * node_mask, node_mask, model)
+        parts = [pos[mask_b]]
+        if len(widths) > 1:
+            parts.append((torch.clamp(charge, min=-bfn.CLAMP, max=bfn.CLAMP) * node_mask)[mask_b])
+        return torch.cat(parts, dim=1)
+
+    ctx = {"node_mask": node_mask, "edge_mask": edge_mask, "context": context, "mask_b": mask_b,
+           "like": like, "mu_charge": mu_charge}
+    flat = FlatNoise(active.rng, active.seed, segment_ids, active.molecules_seen)
+    clamp = options.get("clamp_sender", sampler.native)
+    chain = loop.Chain(model, sampler, noise=bfn.split_noise(flat, widths), context=ctx, before_step=before_step,
+                       shape_noise=(bfn.clamp_sender if clamp else bfn.project_noise)(project),
+                       first_step=bfn.first_step_rule(options))
+    if flavour == "optimal_sampling":
+        _optimal_sampling_chain(model, chain, flat, project)
+
+    theta_traj = []
+
+    def record(info: loop.StepInfo):
+        x0, aux = info.prediction.x0, info.prediction.aux
+        if aux is None:
+            theta_traj.append((x0[:, :3], x0[:, 3:]))
+        else:
+            theta_traj.append((info.x if flavour == "optimal_sampling" else x0, aux))
+
+    x = loop.sample(chain, torch.zeros((int(segment_ids.numel()), sum(widths))).to(dev), grid, callback=record)
+    mu_pos, charge = _padded(x, ctx)
+    mu_pos, charge = (torch.clamp(v, min=-bfn.CLAMP, max=bfn.CLAMP) for v in (mu_pos, charge))
+    t_net, g_coord, g_charge = _t_net(model, grid[-2], n_samples, dev)
     if model.atom_type_pred:
-        coord_final, types_final, _ = _call_net(model, t_net, mu_pos_t, mu_charge_t, node_mask,
-                                                edge_mask, context, g_coord, g_charge)
+        coord_final, types_final, _ = _call_net(model, t_net, mu_pos, charge, node_mask, edge_mask, context,
+                                                g_coord, g_charge)
         theta_traj.append((coord_final, types_final))
     else:
-        coord_final, _, k_final = _call_net(model, t_net, mu_pos_t, mu_charge_t, node_mask, edge_mask,
-                                            context, 1 - model.sigma1_coord ** 2,
-                                            1 - model.sigma1_charges ** 2)
+        coord_final, _, k_final = _call_net(model, t_net, mu_pos, charge, node_mask, edge_mask, context,
+                                            1 - model.sigma1_coord ** 2, 1 - model.sigma1_charges ** 2)
         theta_traj.append((coord_final, _charge_x0(model, k_final)))
-    bfn.warn_if_collapsed(_flat(mask_b, mu_pos_t), sampler)
-    active.molecules_seen += n_mol
+    bfn.warn_if_collapsed(x[:, :3], sampler)
+    active.molecules_seen += int(node_mask.shape[0])
     return theta_traj, segment_ids
 
 
 def _remove_mean_with_mask(x, node_mask, model=None):
     """Zero centre of mass over the real atoms: upstream's ``diffusion_utils.remove_mean_with_mask``
     (the same op as native) where the model's module has it, else the same formula."""
-    import sys
-
     mod = sys.modules.get(type(model).__module__) if model is not None else None
     fn = getattr(getattr(mod, "diffusion_utils", None), "remove_mean_with_mask", None)
     if fn is not None:
@@ -205,7 +238,7 @@ def _remove_mean_with_mask(x, node_mask, model=None):
     return x - mean * node_mask
 
 
-def patch_points(target) -> list[PatchPoint]:
+def patch_points(adapter, target) -> list[PatchPoint]:
     """Patch points for UniGEM's BFN sampling, appended by ``UniGEMAdapter.patch_points``."""
     cls = target if isinstance(target, type) else type(target)
     points = []
@@ -215,10 +248,9 @@ def patch_points(target) -> list[PatchPoint]:
 
         def build(native, active, _flavour=flavour):
             def method(self, n_samples, n_nodes, node_mask, edge_mask, context, sample_steps=1000):
-                with torch.no_grad(), bfn.cuda_linspace_on_cpu():
+                with torch.no_grad(), adapter.runtime():
                     return unigem_bfn_loop(self, active(), n_samples, n_nodes, node_mask, edge_mask,
                                            context, sample_steps, flavour=_flavour)
-            method.__wrapped__ = native
             return method
 
         points.append(PatchPoint(target, attr, build))
@@ -226,35 +258,27 @@ def patch_points(target) -> list[PatchPoint]:
 
 
 def sample_molecules(adapter, model, n_samples: int, sampler, *, n_steps=None, seed: int = 0,
-                     first_index: int = 0, batch_size: int = 100, progress=None) -> dict:
+                     first_index: int = 0, batch_size: int = 100, progress=None,
+                     rng: str = "per_molecule") -> dict:
     """``UniGEMAdapter.sample_molecules`` for BFN models (``args.bfn_schedule``): calls the
     patched ``sample_bfn`` directly (all molecules of every batch are kept -- UniGEM's own BFN
     eval loop drops the last one of each batch).  Atom types: the head's final prediction
     (``atom_type_pred``) or the charge decoded to the nearest anchor ``(2 Z - 1) / max(Z) - 1``."""
-    import numpy as np
-
     import stomax
 
-    info = getattr(model, "_stomax_info", None)
-    if info is None:
-        raise SamplerValueError("load the UniGEM model with the unigem adapter's load_model() first")
-    if isinstance(sampler, str):
-        sampler = stomax.sampler(sampler)
-    dataset_info = info["dataset_info"]
     steps = int(n_steps) if n_steps is not None else 1000
-    max_n = int(dataset_info["max_n_nodes"])
-    atomic_nb = list(dataset_info.get("atomic_nb", [1, 6, 7, 8, 9]))
+    max_n = int(model.dataset_info["max_n_nodes"])
+    atomic_nb = list(model.dataset_info.get("atomic_nb", [1, 6, 7, 8, 9]))
     anchors = torch.tensor([(2 * k - 1) / max(atomic_nb) - 1 for k in atomic_nb])
-    if sampler.rng == "global":
+    if rng == "global":
         torch.manual_seed(seed)
     pos, types, masks = [], [], []
     done = 0
-    with stomax.use(model, sampler) as active:
+    with stomax.use(model.module, sampler, rng=rng, seed=seed) as active:
         active.molecules_seen = first_index
         while done < n_samples:
             bs = min(batch_size, n_samples - done)
-            nodes = adapter._node_counts(info["nodes_dist"], bs, sampler, seed, first_index + done)
-            nodes = [int(v) for v in (nodes.tolist() if hasattr(nodes, "tolist") else nodes)]
+            nodes = [int(v) for v in adapter.node_counts(model, bs, rng, seed, first_index + done).tolist()]
             node_mask = torch.zeros(bs, max_n)
             for k, n in enumerate(nodes):
                 node_mask[k, :n] = 1
@@ -262,7 +286,7 @@ def sample_molecules(adapter, model, n_samples: int, sampler, *, n_steps=None, s
             edge_mask *= ~torch.eye(max_n, dtype=torch.bool).unsqueeze(0)
             edge_mask = edge_mask.view(bs * max_n * max_n, 1)
             node_mask = node_mask.unsqueeze(2)
-            traj, seg = model.sample_bfn(bs, max_n, node_mask, edge_mask, None, sample_steps=steps)
+            traj, seg = model.module.sample_bfn(bs, max_n, node_mask, edge_mask, None, sample_steps=steps)
             x, h = traj[-1]
             t = h.argmax(1) if h.shape[-1] > 1 else (h[:, :1].cpu() - anchors).abs().argmin(dim=-1)
             mask_b = node_mask.squeeze(2).bool()

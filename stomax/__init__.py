@@ -12,21 +12,29 @@ __version__ = "0.1.0"
 
 from .errors import (AdapterError, NonFiniteError, PatchError, SamplerValueError, StomaxError,
                      StomaxWarning, UnknownSamplerError)
-from .samplers import Coefficients, Sampler, SamplerSpec
+from .samplers import Coefficients, Sampler, SamplerSpec, StepOutput
 
 
 def sampler(name: str = "stomax", /, **params) -> Sampler:
     """A sampler of the family by name: ``"default"`` (the model's native rule), ``"markov"``,
     ``"ddim"``, ``"stomax"``, ``"interp"`` (``p_prime=`` or ``p_double_prime=``) or any name a
-    plugin registers.  Common parameters: ``var=`` ("sde", "posterior", "unigem"),
-    ``temperature=``, ``rng=`` ("global", "per_molecule"), ``seed=``.
+    plugin registers.  Common parameters: ``var=`` ("sde", "posterior", "unigem",
+    "unigem_accurate"), ``temperature=``.  The noise source is not the sampler's: pass
+    ``rng=`` / ``seed=`` to :func:`use` or to an adapter's ``sample_molecules``.
     """
     from .plugins import sampler_specs
 
+    if not isinstance(name, str):
+        raise UnknownSamplerError(f"a sampler name must be a string, got {type(name).__name__} {name!r}")
     specs = sampler_specs()
     if name not in specs:
         raise UnknownSamplerError(f"unknown sampler {name!r}; known samplers: {', '.join(sorted(specs))}")
     spec = specs[name]
+    moved = sorted({"rng", "seed"} & set(params))
+    if moved:
+        raise SamplerValueError(f"{', '.join(moved)} belong(s) to the noise source, not the sampler: pass "
+                                "them to stomax.use(model, sampler, rng=..., seed=...) or to "
+                                "sample_molecules(..., rng=..., seed=...)")
     unknown = sorted(set(params) - set(spec.params)) if spec.params else []
     if unknown:
         raise SamplerValueError(f"sampler {name!r} takes no parameter {', '.join(unknown)}; "
@@ -36,12 +44,14 @@ def sampler(name: str = "stomax", /, **params) -> Sampler:
 
 def use(target, sampler="stomax", /, **params):
     """Context manager: ``target``'s own sampling code uses ``sampler`` inside the block; the
-    original is restored on exit (also on an exception).  See :func:`stomax.patching.use`."""
+    original is restored on exit (also on an exception).  Keywords: sampler parameters,
+    ``rng=`` ("global": upstream RNG order, or "per_molecule"), ``seed=``, ``options={...}``
+    (adapter options).  See :func:`stomax.patching.use`."""
     from .patching import use as _use
 
     return _use(target, sampler, **params)
 
 
-__all__ = ["sampler", "use", "Sampler", "SamplerSpec", "Coefficients", "StomaxError",
+__all__ = ["sampler", "use", "Sampler", "SamplerSpec", "Coefficients", "StepOutput", "StomaxError",
            "SamplerValueError", "UnknownSamplerError", "AdapterError", "PatchError",
            "NonFiniteError", "StomaxWarning", "__version__"]

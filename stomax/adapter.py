@@ -1,23 +1,39 @@
 """The base class every adapter (one per upstream codebase) derives from.
 
-An adapter does three things:
+An adapter maps one upstream codebase, and nothing else:
 
-1. recognises its models (:meth:`Adapter.claims`),
-2. says which attributes to patch and builds their replacements (:meth:`Adapter.patch_points`),
-   used by :func:`stomax.use` in memory,
-3. for ``stomax patch / unpatch / status / run``, says how to recognise a checkout on disk and
-   where its code is (:attr:`module`, :attr:`module_file`, :attr:`patch_class`,
-   :meth:`verify_checkout`).
+1. it recognises its models and checkouts (:meth:`Adapter.claims`, :meth:`verify_checkout`,
+   :attr:`module`, :attr:`module_file`, :attr:`patch_class`);
+2. it implements the two model hooks, :meth:`predict_eps` (network call + output conversion)
+   and :meth:`schedule`, as plain methods -- the plugin manager calls them for the models the
+   adapter claims (:class:`stomax.plugins.AdapterPlugin`);
+3. it names its patch points (:meth:`patch_points`, used by :func:`stomax.use` and ``stomax
+   patch``), whose replacements run the step through :func:`stomax.loop.step`;
+4. it loads a trained model into a typed :class:`LoadedModel` and samples it
+   (:meth:`load_model`, :meth:`sample_molecules`) for ``stomax bench``.
 
-It also implements the ``predict_eps`` and ``schedule`` hooks for the models it claims.
+A new model family is a separate package with an ``Adapter`` subclass registered under the
+entry-point group ``stomax.adapters`` (see the README, "Writing an adapter").
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from .errors import PatchError
+from .errors import AdapterError, PatchError
+
+
+@dataclass
+class LoadedModel:
+    """A trained model as :meth:`Adapter.load_model` returns it: ``module`` is the upstream model
+    object the hooks take; ``describe`` what a benchmark manifest records (checkpoint sha256,
+    upstream commit, dataset, ...).  Adapters subclass it for what else they need."""
+
+    adapter: "Adapter"
+    module: Any
+    dataset: str = "qm9"
+    describe: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -52,6 +68,23 @@ class Adapter:
     checkout_markers: tuple[str, ...] = ()
     #: adapter options accepted in ``use(..., options={...})`` and ``--param``: name -> description
     options: dict = {}
+
+    # ---------------------------------------------------------------- the model hooks
+    def predict_eps(self, model, x_t, t, context):
+        """``eps_hat`` (tensor like ``x_t``) or a :class:`stomax.loop.Prediction` (x0 models)."""
+        raise NotImplementedError(f"adapter {self.name!r} does not implement predict_eps")
+
+    def schedule(self, model, t):
+        """``(mu_t, sigma_t)`` of ``model``'s noise schedule at model time ``t``."""
+        raise NotImplementedError(f"adapter {self.name!r} does not implement schedule")
+
+    def check_options(self, options: dict) -> dict:
+        """Refuse unknown adapter options (one clear error naming them); returns ``options``."""
+        unknown = sorted(set(options) - set(self.options or {}))
+        if unknown:
+            known = ", ".join(sorted(self.options or {})) or "none"
+            raise AdapterError(f"adapter {self.name!r} has no option {', '.join(unknown)}; its options: {known}")
+        return options
 
     # -------------------------------------------------------------- in-memory patching
     def claims(self, target) -> bool:
@@ -94,29 +127,48 @@ class Adapter:
         return path
 
     # ------------------------------------------------------------ benchmarking (bench)
-    def load_model(self, model_path=None, checkout=None, device: str = "cpu"):
+    def load_model(self, model_path=None, checkout=None, device: str = "cpu") -> LoadedModel:
         """Load a trained model: ``model_path`` is the upstream output/model directory (or the
         embedded weights when None), ``checkout`` the upstream repository root."""
         raise NotImplementedError(f"adapter {self.name!r} cannot load models for `stomax bench`")
 
-    def sample_molecules(self, model, n_samples: int, sampler, *, n_steps: int | None = None,
+    def sample_molecules(self, model: LoadedModel, n_samples: int, sampler, *, n_steps: int | None = None,
                          seed: int = 0, first_index: int = 0, batch_size: int = 100,
-                         progress=None) -> dict:
+                         progress=None, rng: str = "per_molecule") -> dict:
         """Sample ``n_samples`` molecules with ``sampler``; molecule ``i`` of the call is global
-        molecule ``first_index + i`` (per-molecule seeds).  Returns numpy arrays
-        ``positions`` (M, N, 3) float32 Angstrom, ``atom_types`` (M, N) int64 (indices into the
-        dataset's atom decoder), ``node_mask`` (M, N) bool, optionally ``charges``.
-        ``progress(k)`` is called with the number of molecules finished, when given."""
+        molecule ``first_index + i``.  ``rng="per_molecule"``: every molecule draws from its
+        own generator seeded from ``(seed, first_index + i)``; ``"global"``: the global torch
+        RNG seeded with ``seed``, in the upstream order.  Returns numpy arrays ``positions``
+        (M, N, 3) float32 Angstrom, ``atom_types`` (M, N) int64 (indices into the dataset's atom
+        decoder), ``node_mask`` (M, N) bool, optionally ``charges``.  ``progress(k)`` is called
+        with the number of molecules finished, when given."""
         raise NotImplementedError(f"adapter {self.name!r} cannot sample for `stomax bench`")
 
-    def describe_model(self, model) -> dict:
+    def describe_model(self, model: LoadedModel) -> dict:
         """What a benchmark manifest records about ``model``: e.g. ``checkpoint_sha256``,
         ``upstream_commit``, ``dataset`` ("qm9" or "geom")."""
-        return {}
+        return dict(self.loaded(model).describe)
 
-    def prepare_runtime(self) -> None:
-        """Called before the upstream module is imported in a patched process (e.g. CPU
-        workarounds).  Default: nothing."""
+    def loaded(self, model) -> LoadedModel:
+        """``model`` as this adapter's :class:`LoadedModel`, or one clear error."""
+        if not isinstance(model, LoadedModel) or model.adapter is not self:
+            raise AdapterError(f"adapter {self.name!r}: load the model with its load_model() first "
+                               f"(got {type(model).__name__})")
+        return model
+
+    def module_of(self, model):
+        """The upstream model object inside a :class:`LoadedModel`."""
+        return self.loaded(model).module
+
+    def runtime(self):
+        """A context manager for the compatibility shims the upstream code needs (CPU stand-ins
+        for hard-coded ``cuda``, missing compiled dependencies, ``torch.load`` defaults, ...):
+        installed on entry, restored on exit.  :func:`stomax.use`, ``load_model`` and
+        ``sample_molecules`` run inside it; a patched upstream process for its whole life.
+        Default: nothing."""
+        import contextlib
+
+        return contextlib.nullcontext()
 
     def __repr__(self) -> str:
         return f"<stomax adapter {self.name}>"

@@ -6,6 +6,8 @@ checkout) and enters :func:`stomax.use` on the adapter's class for the rest of t
 """
 from __future__ import annotations
 
+import atexit
+import contextlib
 import importlib.abc
 import importlib.util
 import json
@@ -13,19 +15,22 @@ import os
 import sys
 from pathlib import Path
 
-_ACTIVE: list = []  # entered use() contexts, kept alive for the life of the process
-_PREPARED: set = set()  # adapters whose prepare_runtime has run in this process
+#: the patched process's block: the adapter's runtime shims and its use() context, entered once
+#: and closed when the process exits
+_PROCESS = contextlib.ExitStack()
+atexit.register(_PROCESS.close)
+_PREPARED: set = set()  # adapters whose runtime is entered in this process
 
 
 def _prepare(adapter) -> None:
     if adapter.name not in _PREPARED:
         _PREPARED.add(adapter.name)
-        adapter.prepare_runtime()
+        _PROCESS.enter_context(adapter.runtime())
 
 
 def prepare(module_file: str | None) -> None:
-    """First line of a patched module: run the adapter's ``prepare_runtime`` before the
-    module's own imports (CPU workarounds, import stand-ins)."""
+    """First line of a patched module: enter the adapter's runtime shims (CPU workarounds,
+    import stand-ins) before the module's own imports, for the life of the process."""
     config = _find_config(module_file)
     if config is None:
         return
@@ -64,10 +69,8 @@ def activate(module_globals: dict) -> None:
     cls = module_globals.get(adapter.patch_class)
     if cls is None:
         raise RuntimeError(f"stomax: {module_globals.get('__name__')} defines no {adapter.patch_class}")
-    cm = stomax.use(cls, config["sampler"], **config.get("params", {}),
-                    options=config.get("options", {}))
-    cm.__enter__()
-    _ACTIVE.append(cm)
+    _PROCESS.enter_context(stomax.use(cls, config["sampler"], **config.get("params", {}),
+                                      options=config.get("options", {})))
     if not os.environ.get("STOMAX_QUIET"):
         print(f"stomax: {adapter.name} {adapter.patch_class} samples with {config['label']}"
               + (f" options={config['options']}" if config.get("options") else ""), file=sys.stderr)

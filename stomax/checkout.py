@@ -36,7 +36,7 @@ ENV_CONFIG = "STOMAX_PATCH"
 BEGIN = "# >>> stomax patch >>> (remove with `stomax unpatch`; do not edit)"
 END = "# <<< stomax patch <<<"
 HOOK_LINE = "import stomax.autopatch as _stomax_autopatch; _stomax_autopatch.activate(globals())"
-#: runs the adapter's ``prepare_runtime`` (CPU workarounds, stand-ins) before the module's imports
+#: enters the adapter's runtime shims (CPU workarounds, stand-ins) before the module's imports
 PREPARE_LINE = "import stomax.autopatch as _stomax_autopatch; _stomax_autopatch.prepare(__file__)  # stomax patch"
 
 
@@ -67,6 +67,7 @@ def make_config(repo: str, sampler: str, params: dict[str, Any]) -> dict[str, An
     adapter = get_adapter(repo)
     s_params, options = split_sampler_params(sampler, params, adapter)
     s = stomax.sampler(sampler, **s_params)  # raises on bad names / values before any write
+    options = adapter.check_options(options)
     return {"repo": adapter.name, "sampler": sampler, "params": s_params, "options": options,
             "label": s.label(), "stomax_version": __version__}
 

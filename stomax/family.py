@@ -35,7 +35,8 @@ Variance rules (``var``), all multiplied by a temperature factor:
   (``alpha_t ~ 1 - t^2``): ``2 sigma_t^2 (mu_s - 2 t dt) / mu_t - 2 sigma_t sigma_t' dt`` with
   ``sigma_t' = 2 t (1 - t^2) / sigma_t`` and ``dt = t - s``, falling back to ``2 sigma_t sigma_s``
   where that is not positive (near t = 1).  It needs the step times ``t``, ``s`` (model time in
-  [0, 1]): rules flagged ``needs_time`` receive ``mu_t, mu_s, t, s`` as keywords.
+  [0, 1]), which every variance rule receives as keywords (with ``mu_t``, ``mu_s``) and the
+  others ignore.
   ``stomax`` with ``var="unigem_accurate"`` reproduces UniGEM's own ``--optimal_sampling 1``
   samples; ``var="sde"`` is the paper's exact discrete variance for the same mean.
 
@@ -111,23 +112,23 @@ def gamma_p_double_prime(p_double_prime: float) -> Callable[..., torch.Tensor]:
 
 # ------------------------------------------------------------------------ variance rules (var)
 
-def var_sde(sigma_t: Number, sigma_s: Number, gamma: Number) -> torch.Tensor:
+def var_sde(sigma_t: Number, sigma_s: Number, gamma: Number, **_) -> torch.Tensor:
     """Exact discrete reverse SDE (paper Eq. 8): ``2 sigma_t (sigma_s - gamma)``."""
     return 2.0 * _t(sigma_t) * (_t(sigma_s) - _t(gamma))
 
 
-def var_posterior(sigma_t: Number, sigma_s: Number, gamma: Number) -> torch.Tensor:
+def var_posterior(sigma_t: Number, sigma_s: Number, gamma: Number, **_) -> torch.Tensor:
     """Marginal-consistent (DDIM-style): ``sigma_s^2 - gamma^2``."""
     return _t(sigma_s) ** 2 - _t(gamma) ** 2
 
 
-def var_unigem(sigma_t: Number, sigma_s: Number, gamma: Number) -> torch.Tensor:
+def var_unigem(sigma_t: Number, sigma_s: Number, gamma: Number, **_) -> torch.Tensor:
     """UniGEM ``--optimal_sampling`` approximation: ``2 sigma_t sigma_s`` (ignores gamma)."""
     return 2.0 * _t(sigma_t) * _t(sigma_s) * torch.ones_like(_t(gamma))
 
 
 def var_unigem_accurate(sigma_t: Number, sigma_s: Number, gamma: Number, *, mu_t: Number,
-                        mu_s: Number, t: Number, s: Number) -> torch.Tensor:
+                        mu_s: Number, t: Number | None, s: Number | None) -> torch.Tensor:
     """UniGEM ``--optimal_sampling 1`` "accurate version" (``polynomial_2`` schedule only).
 
     ``2 sigma_t^2 (mu_s + alpha_t' dt) / mu_t - 2 sigma_t sigma_t' dt`` with ``alpha_t' = -2 t``,
@@ -135,6 +136,9 @@ def var_unigem_accurate(sigma_t: Number, sigma_s: Number, gamma: Number, *, mu_t
     ``2 sigma_t sigma_s`` (as UniGEM does).  Ignores ``gamma`` (UniGEM pairs it with gamma = 0).
     Evaluated in UniGEM's operation order so the values agree bit for bit.
     """
+    if t is None or s is None:
+        raise SamplerValueError("var='unigem_accurate' needs the model times t and s of the step "
+                                "(pass t=, s= to step() / coefficients())")
     sigma_t, sigma_s, mu_t, mu_s, t, s = (_t(v) for v in (sigma_t, sigma_s, mu_t, mu_s, t, s))
     alpha_t_dot = -2 * t
     sigma_t_dot = 2 * t * (1 - t**2) / sigma_t
@@ -145,9 +149,7 @@ def var_unigem_accurate(sigma_t: Number, sigma_s: Number, gamma: Number, *, mu_t
     return torch.where(v > 0, v, fallback)
 
 
-var_unigem_accurate.needs_time = True  # type: ignore[attr-defined]
-
-
+#: every rule is called as ``rule(sigma_t, sigma_s, gamma, mu_t=, mu_s=, t=, s=)``
 VARIANCE_RULES: dict[str, Callable[..., torch.Tensor]] = {
     "sde": var_sde,
     "posterior": var_posterior,
@@ -196,6 +198,39 @@ def check_variance(var: torch.Tensor, sigma_s: Number, sigma_t: Number) -> torch
     return torch.clamp(var, min=0.0)
 
 
+def check_schedule(mu_t: Number, sigma_t: Number, mu_s: Number, sigma_s: Number, *, t=None,
+                   s=None) -> None:
+    """One step's schedule values: finite, ``mu, sigma >= 0`` and a signal-to-noise ratio
+    ``mu / sigma`` that increases from ``t`` to ``s`` (``sigma = 0`` is infinite SNR, ``mu =
+    sigma = 0`` -- a BFN prior -- is zero).  Catches reversed and zero-length steps for every
+    mean rule (``gamma = 0`` alone never fails the gamma check).  Equal SNR is accepted only
+    when the model times ``t != s`` are given (a schedule evaluated in float32 near its end can
+    round two neighbouring grid points to one value, as UniGEM's own BFN code does)."""
+    vals = {"mu_t": _t(mu_t), "sigma_t": _t(sigma_t), "mu_s": _t(mu_s), "sigma_s": _t(sigma_s)}
+    for name, v in vals.items():
+        if not bool(torch.isfinite(v).all()):
+            raise SamplerValueError(f"{name} is not finite ({v.flatten()[~torch.isfinite(v.flatten())][0].item()}): "
+                                    "the schedule values of the step must be finite numbers")
+        if bool((v < 0).any()):
+            raise SamplerValueError(f"{name} is negative ({v.min().item():.6g}): schedule values are >= 0")
+
+    def snr(mu, sigma):
+        inf = torch.full_like(mu * sigma, float("inf"))
+        safe = torch.where(sigma == 0, torch.ones_like(sigma), sigma)
+        return torch.where(sigma == 0, torch.where(mu == 0, torch.zeros_like(inf), inf), mu / safe)
+
+    a, b = snr(vals["mu_t"], vals["sigma_t"]), snr(vals["mu_s"], vals["sigma_s"])
+    distinct = t is not None and s is not None and bool((_t(t) != _t(s)).all())
+    bad = ~(b >= a) if distinct else ~(b > a)
+    if bool(bad.any()):
+        a, b = torch.broadcast_tensors(a, b)
+        i = int(torch.nonzero(bad.expand_as(a).flatten())[0])
+        raise SamplerValueError(
+            f"the signal-to-noise ratio mu/sigma must increase from t to s, got {a.flatten()[i].item():.6g} "
+            f"-> {b.flatten()[i].item():.6g}: the step is reversed or has zero length (time grids run "
+            "from pure noise to data)")
+
+
 # ------------------------------------------------------------------------------- the step
 
 def all_finite(x: torch.Tensor) -> bool:
@@ -203,9 +238,16 @@ def all_finite(x: torch.Tensor) -> bool:
     return bool(torch.isfinite(x.sum())) if x.is_floating_point() else True
 
 
+def _coef(x: Number, like: torch.Tensor) -> torch.Tensor:
+    """A coefficient for arithmetic with ``like``: a per-element coefficient tensor is used in
+    ``like``'s dtype, as a scalar is (so float64 schedule values never promote a float32 sample)."""
+    v = _t(x, like)
+    return v.to(like.dtype) if v.dim() and v.dtype != like.dtype and like.is_floating_point() else v
+
+
 def x0_from_eps(x_t: torch.Tensor, eps_hat: torch.Tensor, mu_t: Number, sigma_t: Number) -> torch.Tensor:
     """``x0_hat = (x_t - sigma_t eps_hat) / mu_t``."""
-    return (x_t - _t(sigma_t, x_t) * eps_hat) / _t(mu_t, x_t)
+    return (x_t - _coef(sigma_t, x_t) * eps_hat) / _coef(mu_t, x_t)
 
 
 def family_step(
@@ -217,8 +259,8 @@ def family_step(
     noise: torch.Tensor | None,
 ) -> torch.Tensor:
     """The update in x0-form: ``x_s = mu_s x0_hat + gamma eps_hat + sqrt(var) z``."""
-    x_s = _t(mu_s, x0_hat) * x0_hat + _t(gamma, x0_hat) * eps_hat
+    x_s = _coef(mu_s, x0_hat) * x0_hat + _coef(gamma, x0_hat) * eps_hat
     var = _t(var, x0_hat)
     if noise is not None and bool((var > 0).any()):
-        x_s = x_s + torch.sqrt(var) * noise
+        x_s = x_s + _coef(torch.sqrt(var), x0_hat) * noise
     return x_s

@@ -49,6 +49,20 @@ def molecule_seed(run_seed: int, index: int) -> int:
     return int((int(state[0]) << 31) ^ int(state[1])) & ((1 << 63) - 1)
 
 
+def draw_num_atoms(sizes: Sequence[int], probs: Sequence[float], run_seed: int,
+                   indices: Sequence[int]) -> np.ndarray:
+    """Atom count of each molecule ``indices[k]`` from the histogram ``(sizes, probs)`` (probs
+    summing to 1), one uniform draw per molecule from its own seed: independent of batching
+    and workers."""
+    sizes = np.asarray(sizes, dtype=np.int64)
+    cdf = np.cumsum(np.asarray(probs, dtype=np.float64))
+    out = np.empty(len(indices), dtype=np.int64)
+    for k, i in enumerate(indices):
+        u = np.random.default_rng([molecule_seed(run_seed, int(i)), 0x5A5E]).random()
+        out[k] = sizes[min(int(np.searchsorted(cdf, u, side="right")), len(sizes) - 1)]
+    return out
+
+
 class GlobalNoise:
     """Standard normal noise from the global torch RNG, masked and CoM-projected."""
 
@@ -58,6 +72,31 @@ class GlobalNoise:
         if m is not None:
             z = z * m
         return remove_mean(z, node_mask, n_com_dims)
+
+
+class FlatNoise:
+    """Noise for a flat ``(n_nodes, D)`` layout where ``segment_ids[j]`` is the molecule of node
+    ``j`` (BFN codebases).  ``rng="global"``: ``torch.randn`` from the global RNG in the
+    caller's order; ``rng="per_molecule"``: molecule ``first_index + k`` (segment ``k``) draws
+    only its own atoms from its own generator.  No masking or projection (the caller's)."""
+
+    def __init__(self, rng: str, run_seed: int, segment_ids: torch.Tensor, first_index: int = 0):
+        self.generators = None
+        if rng == "per_molecule":
+            seg = segment_ids.cpu()
+            n_mol = int(seg.max().item()) + 1 if seg.numel() else 0
+            self.rows = [torch.nonzero(seg == k).flatten() for k in range(n_mol)]
+            self.generators = [torch.Generator(device="cpu").manual_seed(molecule_seed(run_seed, first_index + k))
+                               for k in range(n_mol)]
+
+    def __call__(self, like: torch.Tensor) -> torch.Tensor:
+        if self.generators is None:
+            return torch.randn(like.shape, dtype=like.dtype, device=like.device)
+        out = torch.zeros(like.shape, dtype=like.dtype)
+        for g, rows in zip(self.generators, self.rows):
+            if len(rows):
+                out[rows] = torch.randn((len(rows), *like.shape[1:]), generator=g, dtype=like.dtype)
+        return out.to(like.device)
 
 
 class PerMoleculeNoise:

@@ -1,12 +1,18 @@
 """Sampler objects and the built-in sampler plugin (``default``, ``markov``, ``ddim``, ``stomax``,
 ``interp``).  The math itself lives in :mod:`stomax.family`.
 
-The built-ins register through the entry-point group ``stomax`` exactly like a third-party
-sampler package would: this module is a pluggy plugin (see :mod:`stomax.hookspecs`).
+A :class:`Sampler` is pure: a mean rule (gamma), a variance rule and a temperature, with a
+config that round-trips (``Sampler.from_config(s.config()) == s``).  Where the noise comes from
+(the global torch RNG in upstream order, or per-molecule generators) is an argument of the loop
+(:mod:`stomax.loop`), of :func:`stomax.use` and of ``sample_molecules``, never of the sampler.
+
+The built-ins register through the entry-point group ``stomax.samplers`` exactly like a
+third-party sampler package would: this module is a pluggy plugin (see :mod:`stomax.hookspecs`).
 """
 from __future__ import annotations
 
 import math
+import numbers
 import warnings
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
@@ -16,9 +22,6 @@ import torch
 from . import family
 from .errors import NonFiniteError, SamplerValueError, StomaxWarning
 from .hookspecs import hookimpl
-
-#: where the noise of each step comes from (see :mod:`stomax.noise`)
-RNG_MODES = ("global", "per_molecule")
 
 
 @dataclass(frozen=True)
@@ -32,6 +35,15 @@ class Coefficients:
 
 
 @dataclass(frozen=True)
+class StepOutput:
+    """What one reverse step returns (the ``step`` hook): the new sample ``x_s`` and the clean
+    prediction ``x0_hat`` it was built from (diffusers' ``prev_sample`` / ``pred_original_sample``)."""
+
+    x_s: torch.Tensor
+    x0_hat: torch.Tensor
+
+
+@dataclass(frozen=True)
 class SamplerSpec:
     """What a sampler plugin declares: a name, a one-line summary, its parameters and a factory."""
 
@@ -41,50 +53,53 @@ class SamplerSpec:
     params: Mapping[str, str] = field(default_factory=dict)  # name -> "description (default)"
 
 
+def _tensor_arg(name: str, value):
+    """A step argument as a float or tensor; anything else is one clear error naming it."""
+    if isinstance(value, torch.Tensor):
+        if value.is_complex() or value.dtype == torch.bool:
+            raise SamplerValueError(f"{name} must be a real number or tensor, got dtype {value.dtype}")
+        return value
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        kind = type(value).__name__
+        hint = " (convert numpy arrays with torch.as_tensor)" if kind == "ndarray" else ""
+        raise SamplerValueError(f"{name} must be a number or a torch tensor, got {kind} {value!r:.40}{hint}")
+    return float(value)
+
+
 class Sampler:
     """One member of the family: a mean rule (gamma), a variance rule and a temperature.
 
-    ``step`` is the plain update on tensors; adapters add masks, projections and noise.
+    :meth:`step` is the plain update on tensors (SPEC 3); :meth:`step_output` the same with the
+    typed :class:`StepOutput` the ``step`` hook returns.  Masks, projections and noise are the
+    loop's (:mod:`stomax.loop`).
     """
 
-    def __init__(
-        self,
-        name: str,
-        gamma_rule: Callable[..., torch.Tensor],
-        *,
-        mean: str,
-        var: str = "sde",
-        temperature: float = 1.0,
-        rng: str = "global",
-        seed: int | None = None,
-        params: Mapping[str, Any] | None = None,
-        native: bool = False,
-        check_finite: bool = True,
-    ):
+    def __init__(self, name: str, gamma_rule: Callable[..., torch.Tensor], *, mean: str,
+                 var: str = "sde", temperature: float = 1.0, params: Mapping[str, Any] | None = None):
         if var not in family.VARIANCE_RULES:
             raise SamplerValueError(
                 f"unknown variance rule var={var!r}; choose one of {sorted(family.VARIANCE_RULES)}")
+        if isinstance(temperature, bool):
+            raise SamplerValueError(f"temperature must be a number >= 0, got {temperature!r}")
         try:
             temperature = float(temperature)
         except (TypeError, ValueError):
             raise SamplerValueError(f"temperature must be a number >= 0, got {temperature!r}") from None
         if not (math.isfinite(temperature) and temperature >= 0):
             raise SamplerValueError(f"temperature must be finite and >= 0, got {temperature!r}")
-        if rng not in RNG_MODES:
-            raise SamplerValueError(f"rng must be one of {RNG_MODES}, got {rng!r}")
-        if rng == "per_molecule" and seed is None:
-            seed = 0
         self.name = name
         self.mean = mean
         self.var = var
         self.temperature = temperature
-        self.rng = rng
-        self.seed = None if seed is None else int(seed)
         self.params = dict(params or {})
-        self.native = native
-        self.check_finite = check_finite
         self._gamma_rule = gamma_rule
         self._var_rule = family.VARIANCE_RULES[var]
+
+    @property
+    def native(self) -> bool:
+        """True for ``default``: the model's own rule, so adapters keep native-only details
+        (GeoBFN's sender clamp)."""
+        return self.name == "default"
 
     # ------------------------------------------------------------------ coefficients
     def gamma(self, mu_t, sigma_t, mu_s, sigma_s) -> torch.Tensor:
@@ -92,16 +107,8 @@ class Sampler:
         return family.check_gamma(g, sigma_s)
 
     def variance(self, mu_t, sigma_t, mu_s, sigma_s, gamma, *, t=None, s=None) -> torch.Tensor:
-        """Checked step variance.  Rules flagged ``needs_time`` (``unigem_accurate``) also get
-        ``mu_t, mu_s`` and the model times ``t``, ``s`` of the step, which must then be given."""
-        if getattr(self._var_rule, "needs_time", False):
-            if t is None or s is None:
-                raise SamplerValueError(
-                    f"var={self.var!r} needs the model times t and s of the step (pass t=, s= to "
-                    "step()/coefficients(); adapters do this through StepState.t / .s)")
-            raw = self._var_rule(sigma_t, sigma_s, gamma, mu_t=mu_t, mu_s=mu_s, t=t, s=s)
-        else:
-            raw = self._var_rule(sigma_t, sigma_s, gamma)
+        """Checked step variance (``t``, ``s``: the model times, needed by ``unigem_accurate``)."""
+        raw = self._var_rule(sigma_t, sigma_s, gamma, mu_t=mu_t, mu_s=mu_s, t=t, s=s)
         v = family.check_variance(raw, sigma_s, sigma_t)
         return v * self.temperature if self.temperature != 1.0 else v
 
@@ -117,29 +124,76 @@ class Sampler:
         ``x0_hat`` defaults to ``(x_t - sigma_t eps_hat) / mu_t``; pass it where the model
         predicts it directly (BFN, where ``mu_t = 0`` at the start).  Coefficients may be floats
         or tensors broadcastable against ``x_t``; ``t``, ``s`` (the model times of the step) are
-        needed only by time-aware variance rules such as ``unigem_accurate``.
+        needed only by time-aware variance rules such as ``unigem_accurate``.  Bad input (wrong
+        types or shapes, non-finite values, a reversed or zero-length step) raises one
+        :class:`~stomax.errors.SamplerValueError` / :class:`~stomax.errors.NonFiniteError`.
         """
-        if self.check_finite and not family.all_finite(eps_hat):
-            bad = eps_hat[~torch.isfinite(eps_hat)]
-            if bad.numel():  # (a finite sum can overflow: then nothing is wrong)
-                raise NonFiniteError(
-                    f"eps_hat contains a non-finite value ({bad[0].item()}); the network output is "
-                    f"broken (sampler {self.name!r}) -- refusing to produce a NaN sample")
+        return self.step_output(x_t, eps_hat, mu_t, sigma_t, mu_s, sigma_s, noise,
+                                x0_hat=x0_hat, t=t, s=s).x_s
+
+    def step_output(self, x_t, eps_hat, mu_t, sigma_t, mu_s, sigma_s, noise=None, *, x0_hat=None,
+                    t=None, s=None) -> StepOutput:
+        """:meth:`step` returning the typed :class:`StepOutput` (``x_s``, ``x0_hat``)."""
+        for name, v in (("x_t", x_t), ("eps_hat", eps_hat), ("noise", noise), ("x0_hat", x0_hat)):
+            if v is not None and not isinstance(v, torch.Tensor):
+                raise SamplerValueError(f"{name} must be a torch tensor, got {type(v).__name__}"
+                                        + (" (use torch.as_tensor)" if type(v).__name__ == "ndarray" else ""))
+            if v is not None and not v.is_floating_point():
+                raise SamplerValueError(f"{name} must be a floating-point tensor, got dtype {v.dtype}")
+        for name, v in (("eps_hat", eps_hat), ("noise", noise), ("x0_hat", x0_hat)):
+            if v is not None and v.shape != x_t.shape:
+                raise SamplerValueError(f"{name} has shape {tuple(v.shape)} but x_t has {tuple(x_t.shape)}: "
+                                        "they must match exactly (no broadcasting of samples or noise)")
+        mu_t, sigma_t, mu_s, sigma_s = (_tensor_arg(n, v) for n, v in
+                                        (("mu_t", mu_t), ("sigma_t", sigma_t), ("mu_s", mu_s), ("sigma_s", sigma_s)))
+        for name, v in (("x_t", x_t), ("eps_hat", eps_hat), ("noise", noise), ("x0_hat", x0_hat)):
+            if v is not None and not family.all_finite(v):
+                raise NonFiniteError(f"{name} contains a non-finite value (NaN or inf); "
+                                     f"sampler {self.label()} refuses to produce a NaN sample")
+        family.check_schedule(mu_t, sigma_t, mu_s, sigma_s, t=t, s=s)
         gamma, var = self.coefficients(mu_t, sigma_t, mu_s, sigma_s, t=t, s=s)
         if x0_hat is None:
+            if bool((family._t(mu_t) == 0).any()):
+                raise SamplerValueError("mu_t = 0: x0_hat = (x_t - sigma_t eps_hat) / mu_t is undefined; "
+                                        "pass x0_hat= (a model that predicts x0, e.g. a BFN at t = 0)")
             x0_hat = family.x0_from_eps(x_t, eps_hat, mu_t, sigma_t)
-        return family.family_step(x0_hat, eps_hat, mu_s, gamma, var, noise)
+        x_s = family.family_step(x0_hat, eps_hat, mu_s, gamma, var, noise)
+        if not family.all_finite(x_s):
+            raise NonFiniteError(f"sampler {self.label()} produced a non-finite x_s (overflow: "
+                                 f"|x_t| up to {x_t.abs().max().item():.3g}, |eps_hat| up to "
+                                 f"{eps_hat.abs().max().item():.3g} in {x_t.dtype}); use float32/float64 "
+                                 "inputs of a sane size")
+        return StepOutput(x_s, x0_hat)
 
     # -------------------------------------------------------------------- describing
     def config(self) -> dict[str, Any]:
-        """JSON-able description (what a manifest records)."""
+        """JSON-able description (what a manifest records); :meth:`from_config` rebuilds it."""
         return {"name": self.name, "mean": self.mean, "var": self.var,
-                "temperature": self.temperature, "rng": self.rng, "seed": self.seed,
-                "params": dict(self.params)}
+                "temperature": self.temperature, "params": dict(self.params)}
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any]) -> "Sampler":
+        """The sampler a :meth:`config` describes (through the registry, so plugin samplers too)."""
+        import stomax
+
+        config = dict(config)
+        name = config.get("name")
+        if not isinstance(name, str):
+            raise SamplerValueError(f"a sampler config needs a 'name', got {config!r}")
+        kwargs = dict(config.get("params") or {})
+        if config.get("var") is not None and config["var"] != _DEFAULT_VAR.get(name, "sde"):
+            kwargs["var"] = config["var"]
+        if config.get("temperature", 1.0) != 1.0:
+            kwargs["temperature"] = config["temperature"]
+        s = stomax.sampler(name, **kwargs)
+        if config.get("mean") is not None and s.mean != config["mean"]:
+            raise SamplerValueError(f"sampler config {config!r} does not round-trip: the registered "
+                                    f"{name!r} has mean {s.mean!r}")
+        return s
 
     def label(self) -> str:
         """Short human label, e.g. ``interp(p_prime=0.5)``."""
-        extra = {k: v for k, v in self.params.items()}
+        extra = dict(self.params)
         if self.var != _DEFAULT_VAR.get(self.name, "sde"):
             extra["var"] = self.var
         if self.temperature != 1.0:
@@ -149,7 +203,7 @@ class Sampler:
         return f"{self.name}(" + ",".join(f"{k}={v}" for k, v in extra.items()) + ")"
 
     def __repr__(self) -> str:
-        return f"<stomax.Sampler {self.label()} mean={self.mean} var={self.var} rng={self.rng}>"
+        return f"<stomax.Sampler {self.label()} mean={self.mean} var={self.var}>"
 
     def __eq__(self, other) -> bool:
         return isinstance(other, Sampler) and self.config() == other.config()
@@ -159,6 +213,39 @@ class Sampler:
 
 
 _DEFAULT_VAR = {"default": "posterior"}
+
+
+class ChannelSplit:
+    """Different samplers on consecutive channel groups of one state: ``parts`` is
+    ``[(n_channels, sampler), ...]`` covering the last dimension in order; the coefficients
+    are per-channel tensors (last dimension) or scalars.  Used where an upstream updates two
+    variables of one state by different rules (UniGEM's BFN optimal sampling keeps the native
+    rule for the charge)."""
+
+    def __init__(self, parts):
+        self.parts = [(int(w), s) for w, s in parts]
+
+    @property
+    def native(self) -> bool:
+        return all(s.native for _, s in self.parts)
+
+    def label(self) -> str:
+        return "+".join(s.label() for _, s in self.parts)
+
+    def _slices(self, *tensors):
+        at = 0
+        for w, s in self.parts:
+            yield s, [v[..., at:at + w] if isinstance(v, torch.Tensor) and v.dim() else v for v in tensors]
+            at += w
+
+    def step_output(self, x_t, eps_hat, mu_t, sigma_t, mu_s, sigma_s, noise=None, *, x0_hat=None,
+                    t=None, s=None) -> StepOutput:
+        outs = [smp.step_output(*args[:7], x0_hat=args[7], t=t, s=s) for smp, args in
+                self._slices(x_t, eps_hat, mu_t, sigma_t, mu_s, sigma_s, noise, x0_hat)]
+        return StepOutput(torch.cat([o.x_s for o in outs], -1), torch.cat([o.x0_hat for o in outs], -1))
+
+    def __repr__(self) -> str:
+        return f"<stomax.ChannelSplit {self.label()}>"
 
 
 def _warn_or_refuse_half_variance(name: str, allow_biased: bool) -> None:
@@ -172,33 +259,28 @@ def _warn_or_refuse_half_variance(name: str, allow_biased: bool) -> None:
 
 # ---------------------------------------------------------------------------- factories
 
-def make_default(*, temperature: float = 1.0, rng: str = "global", seed=None) -> Sampler:
-    """The model's native rule: Markov mean, posterior variance, upstream RNG order."""
-    return Sampler("default", family.gamma_markov, mean="markov", var="posterior",
-                   temperature=temperature, rng=rng, seed=seed, native=True)
+def make_default(*, temperature: float = 1.0) -> Sampler:
+    """The model's native rule: Markov mean, posterior variance."""
+    return Sampler("default", family.gamma_markov, mean="markov", var="posterior", temperature=temperature)
 
 
-def make_markov(*, var: str = "sde", temperature: float = 1.0, rng: str = "global", seed=None) -> Sampler:
-    return Sampler("markov", family.gamma_markov, mean="markov", var=var,
-                   temperature=temperature, rng=rng, seed=seed)
+def make_markov(*, var: str = "sde", temperature: float = 1.0) -> Sampler:
+    return Sampler("markov", family.gamma_markov, mean="markov", var=var, temperature=temperature)
 
 
-def make_ddim(*, var: str = "sde", temperature: float = 1.0, rng: str = "global", seed=None) -> Sampler:
+def make_ddim(*, var: str = "sde", temperature: float = 1.0) -> Sampler:
     # gamma = sigma_s makes both variance rules exactly 0
-    return Sampler("ddim", family.gamma_ddim, mean="ddim", var=var,
-                   temperature=temperature, rng=rng, seed=seed)
+    return Sampler("ddim", family.gamma_ddim, mean="ddim", var=var, temperature=temperature)
 
 
-def make_stomax(*, var: str = "sde", temperature: float = 1.0, rng: str = "global", seed=None,
-                allow_biased: bool = False) -> Sampler:
+def make_stomax(*, var: str = "sde", temperature: float = 1.0, allow_biased: bool = False) -> Sampler:
     if var == "posterior":
         _warn_or_refuse_half_variance("stomax", allow_biased)
-    return Sampler("stomax", family.gamma_stomax, mean="stomax", var=var,
-                   temperature=temperature, rng=rng, seed=seed)
+    return Sampler("stomax", family.gamma_stomax, mean="stomax", var=var, temperature=temperature)
 
 
 def make_interp(*, p_prime=None, p_double_prime=None, var: str = "sde", temperature: float = 1.0,
-                rng: str = "global", seed=None, allow_biased: bool = False) -> Sampler:
+                allow_biased: bool = False) -> Sampler:
     if (p_prime is None) == (p_double_prime is None):
         raise SamplerValueError(
             "interp needs exactly one of p_prime (StoMax<->Markov: 0 = StoMax, 1 = Markov) or "
@@ -210,23 +292,21 @@ def make_interp(*, p_prime=None, p_double_prime=None, var: str = "sde", temperat
         if var == "posterior" and p == 0.0:
             _warn_or_refuse_half_variance("interp(p_prime=0)", allow_biased)
         return Sampler("interp", family.gamma_p_prime(p), mean="stomax-markov", var=var,
-                       temperature=temperature, rng=rng, seed=seed, params={"p_prime": p})
+                       temperature=temperature, params={"p_prime": p})
     family.check_unit_interval("p_double_prime", p_double_prime)
     p = float(p_double_prime)
     return Sampler("interp", family.gamma_p_double_prime(p), mean="markov-ddim", var=var,
-                   temperature=temperature, rng=rng, seed=seed, params={"p_double_prime": p})
+                   temperature=temperature, params={"p_double_prime": p})
 
 
 _COMMON = {
     "var": "variance rule: sde (default), posterior, unigem, unigem_accurate",
     "temperature": "factor on the variance (1.0)",
-    "rng": "global (upstream torch RNG order, default) or per_molecule",
-    "seed": "run seed for rng=per_molecule (0)",
 }
 
 BUILTIN_SPECS = [
     SamplerSpec("default", "the model's native rule: Markov mean + posterior variance (DDPM / BFN)",
-                make_default, {k: v for k, v in _COMMON.items() if k != "var"}),
+                make_default, {"temperature": _COMMON["temperature"]}),
     SamplerSpec("markov", "Markov mean gamma = mu_t sigma_s^2 / (mu_s sigma_t)", make_markov, _COMMON),
     SamplerSpec("ddim", "deterministic mean gamma = sigma_s (variance 0)", make_ddim, _COMMON),
     SamplerSpec("stomax", "maximally stochastic mean gamma = 0", make_stomax,
@@ -248,8 +328,9 @@ def stomax_samplers():
 
 @hookimpl(trylast=True)
 def step(state, eps_hat, coeffs, noise, sampler):
-    """Built-in update: any :class:`Sampler` steps with its own family formula."""
-    if not isinstance(sampler, Sampler):
+    """Built-in update: any :class:`Sampler` (or :class:`ChannelSplit` of them) steps with its
+    own family formula."""
+    if not isinstance(sampler, (Sampler, ChannelSplit)):
         return None
-    return sampler.step(state.x_t, eps_hat, coeffs.mu_t, coeffs.sigma_t, coeffs.mu_s,
-                        coeffs.sigma_s, noise, x0_hat=state.x0_hat, t=state.t, s=state.s)
+    return sampler.step_output(state.x_t, eps_hat, coeffs.mu_t, coeffs.sigma_t, coeffs.mu_s,
+                               coeffs.sigma_s, noise, x0_hat=state.x0_hat, t=state.t, s=state.s)

@@ -26,14 +26,8 @@ __all__ = ["sample", "draw_num_atoms", "make_grid"]
 
 def draw_num_atoms(seed: int, indices: Sequence[int]) -> np.ndarray:
     """Atom count of each molecule, from the QM9 histogram, seeded per molecule."""
-    from stomax.noise import molecule_seed
-    sizes, probs = n_nodes_distribution()
-    cdf = np.cumsum(probs)
-    out = np.empty(len(indices), dtype=np.int64)
-    for k, i in enumerate(indices):
-        u = np.random.default_rng([molecule_seed(seed, int(i)), 0x5A5E]).random()
-        out[k] = sizes[min(int(np.searchsorted(cdf, u, side="right")), len(sizes) - 1)]
-    return out
+    from stomax.noise import draw_num_atoms as draw
+    return draw(*n_nodes_distribution(), seed, indices)
 
 
 def make_grid(T: int, n_steps: int | None = None, grid=None) -> list[int]:
@@ -67,38 +61,30 @@ def _as_sampler(sampler):
 @torch.no_grad()
 def _sample_batch(model: EmbeddedModel, n: int, indices, grid, sampler, seed, progress=None,
                   start=None):
-    """One same-size batch over ``grid``, then the t = 0 decode.  ``start(noise)`` maps the
-    first per-molecule noise draw to the starting state (default: the noise itself, the prior
-    at t = T; a partial chain passes ``lambda e: mu_t0 z0 + sigma_t0 e``)."""
-    from stomax.core import StepState, reverse_step
+    """One same-size batch over ``grid`` (integer timesteps) through :func:`stomax.loop.sample`,
+    then the t = 0 decode.  ``start(noise)`` maps the first per-molecule noise draw to the
+    starting state (default: the noise itself, the prior at t = T; a partial chain passes
+    ``lambda e: mu_t0 z0 + sigma_t0 e``)."""
+    from stomax import loop
     from stomax.noise import PerMoleculeNoise, remove_mean
-    from stomax.samplers import Coefficients
 
     B = len(indices)
-    D = model.state_dim
     noise = PerMoleculeNoise(seed, indices)
     mask = torch.ones(B, n, dtype=torch.bool)
-    like = torch.empty(B, n, D)
-    sched = model.schedule
-    T = sched.T
+    like = torch.empty(B, n, model.state_dim)
+    T = model.schedule.T
+    chain = loop.Chain(model, sampler, noise=lambda _like: noise(like, mask, 3),
+                       context={"node_mask": mask}, project=loop.masked_projection(mask, 3))
     z = noise(like, mask, 3)
     if start is not None:
         z = start(z)
-    for t, s in zip(grid[:-1], grid[1:]):
-        eps = model.predict_eps(z, float(t) / T, mask)
-        mu_t, sigma_t = (float(v) for v in (sched.mu[t], sched.sigma[t]))
-        mu_s, sigma_s = (float(v) for v in (sched.mu[s], sched.sigma[s]))
-        zn = noise(like, mask, 3)
-        z = reverse_step(StepState(z, mask, 3, None, t / T, s / T), eps,
-                         Coefficients(mu_t, sigma_t, mu_s, sigma_s), zn, sampler)
-        if progress is not None:
-            progress(0)
+    z = loop.sample(chain, z, [t / T for t in grid],
+                    callback=None if progress is None else (lambda info: progress(0)))
     # t = 0 decode (EDM sample_p_xh_given_z0)
-    mu0, sigma0 = float(sched.mu[0]), float(sched.sigma[0])
+    mu0, sigma0 = (float(v) for v in model.schedule.at(0, torch.float64))
     eps = model.predict_eps(z, 0.0, mask)
     x0 = (z - sigma0 * eps) / mu0
-    zn = noise(like, mask, 3)
-    xh = x0 + (sigma0 / mu0) * zn
+    xh = x0 + (sigma0 / mu0) * noise(like, mask, 3)
     pos = remove_mean(xh[..., :3], mask) * NORM_X
     onehot = z[..., 3:3 + model.num_classes] * NORM_ONEHOT
     types = onehot.argmax(-1)
