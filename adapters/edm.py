@@ -231,9 +231,10 @@ class EDMAdapter(Adapter):
                     del self.sample_combined_position_feature_noise
             ap.molecules_seen += int(n_samples)
             if os.environ.get("STOMAX_VERBOSE"):
-                n_steps = ap.options.get("n_steps") or int(self.T)
-                print(f"stomax: {adapter.name} sampled {int(n_samples)} molecules, {n_steps} steps with "
-                      f"{ap.sampler.label()}", file=sys.stderr)
+                n_steps = ap.options.get("n_steps")
+                grid = f" on a {n_steps}-step lattice grid" if n_steps and int(n_steps) != int(self.T) else ""
+                print(f"stomax: {adapter.name} sampled {int(n_samples)} molecules, {n_steps or int(self.T)} "
+                      f"steps with {ap.sampler.label()}{grid}", file=sys.stderr)
             return out
 
         return sample
@@ -284,7 +285,7 @@ class EDMAdapter(Adapter):
         self.fix_args(args)
         args.cuda = str(device).startswith("cuda")
         args.device = torch.device(device)
-        with self.runtime():
+        with self.shims():
             qm9_models, qm9_sampling, datasets_config = _upstream.import_checkout(
                 root, ["qm9.models", "qm9.sampling", "configs.datasets_config"])
             dataset_info = datasets_config.get_dataset_info(args.dataset, args.remove_h)

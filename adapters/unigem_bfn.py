@@ -248,7 +248,7 @@ def patch_points(adapter, target) -> list[PatchPoint]:
 
         def build(native, active, _flavour=flavour):
             def method(self, n_samples, n_nodes, node_mask, edge_mask, context, sample_steps=1000):
-                with torch.no_grad(), adapter.runtime():
+                with torch.no_grad(), adapter.shims():
                     return unigem_bfn_loop(self, active(), n_samples, n_nodes, node_mask, edge_mask,
                                            context, sample_steps, flavour=_flavour)
             return method

@@ -35,10 +35,11 @@ def main(argv=None) -> float:
 
     import stomax
     from stomax_adapters import _upstream
+    import upstream_models
 
     torch.set_num_threads(a.threads)
-    args = _upstream.tiny_args("edm", nf=a.nf, n_layers=a.layers, timesteps=a.steps)
-    model, _, _ = _upstream.build_model(a.repo, args)
+    args = upstream_models.tiny_args("edm", nf=a.nf, n_layers=a.layers, timesteps=a.steps)
+    model, _, _ = upstream_models.build_model(a.repo, args)
     B, N = a.batch, a.n_nodes
     nm = torch.ones(B, N, 1)
     for i in range(B):  # a spread of molecule sizes, padded like qm9.sampling.sample

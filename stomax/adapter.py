@@ -17,11 +17,16 @@ entry-point group ``stomax.adapters`` (see the README, "Writing an adapter").
 """
 from __future__ import annotations
 
+import contextlib
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from .errors import AdapterError, PatchError
+
+_RUNTIME_LOCK = threading.RLock()
+_RUNTIMES: dict[str, list] = {}  # adapter name -> [depth, the entered runtime's exit stack]
 
 
 @dataclass
@@ -166,9 +171,27 @@ class Adapter:
         installed on entry, restored on exit.  :func:`stomax.use`, ``load_model`` and
         ``sample_molecules`` run inside it; a patched upstream process for its whole life.
         Default: nothing."""
-        import contextlib
-
         return contextlib.nullcontext()
+
+    @contextlib.contextmanager
+    def shims(self) -> Iterator[None]:
+        """:meth:`runtime`, entered once however deeply the blocks that need it nest (a
+        patched process, a ``use`` block, ``load_model``); left when the outermost ends."""
+        with _RUNTIME_LOCK:
+            entry = _RUNTIMES.setdefault(self.name, [0, None])
+            if entry[0] == 0:
+                stack = contextlib.ExitStack()
+                stack.enter_context(self.runtime())
+                entry[1] = stack
+            entry[0] += 1
+        try:
+            yield
+        finally:
+            with _RUNTIME_LOCK:
+                entry[0] -= 1
+                if entry[0] == 0:
+                    stack, entry[1] = entry[1], None
+                    stack.close()
 
     def __repr__(self) -> str:
         return f"<stomax adapter {self.name}>"

@@ -25,7 +25,7 @@ _PREPARED: set = set()  # adapters whose runtime is entered in this process
 def _prepare(adapter) -> None:
     if adapter.name not in _PREPARED:
         _PREPARED.add(adapter.name)
-        _PROCESS.enter_context(adapter.runtime())
+        _PROCESS.enter_context(adapter.shims())
 
 
 def prepare(module_file: str | None) -> None:

@@ -188,7 +188,7 @@ def use(target, sampler="stomax", /, *, rng: str = "global", seed: int = 0, opti
                 _uninstall(slot, active)
             raise
     try:
-        with adapter.runtime():
+        with adapter.shims():
             yield active
     finally:
         with _LOCK:

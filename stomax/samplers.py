@@ -148,8 +148,11 @@ class Sampler:
                                         (("mu_t", mu_t), ("sigma_t", sigma_t), ("mu_s", mu_s), ("sigma_s", sigma_s)))
         for name, v in (("x_t", x_t), ("eps_hat", eps_hat), ("noise", noise), ("x0_hat", x0_hat)):
             if v is not None and not family.all_finite(v):
-                raise NonFiniteError(f"{name} contains a non-finite value (NaN or inf); "
-                                     f"sampler {self.label()} refuses to produce a NaN sample")
+                bad = v[~torch.isfinite(v)]
+                if bad.numel():  # (a finite sum can overflow: then nothing is wrong)
+                    what = "the network output is broken" if name == "eps_hat" else "fix the input"
+                    raise NonFiniteError(f"{name} contains a non-finite value ({bad[0].item()}): {what}; "
+                                         f"sampler {self.label()} refuses to produce a NaN sample")
         family.check_schedule(mu_t, sigma_t, mu_s, sigma_s, t=t, s=s)
         gamma, var = self.coefficients(mu_t, sigma_t, mu_s, sigma_s, t=t, s=s)
         if x0_hat is None:

@@ -32,10 +32,16 @@ class FakeAdapter(Adapter):
         cls = target if isinstance(target, type) else type(target)
         return cls.__name__ == "FakeDiffusion"
 
-    def prepare_runtime(self):
+    def runtime(self):
+        import contextlib
         import sys
 
-        sys.stderr.write("fake prepare_runtime\n")
+        @contextlib.contextmanager
+        def shims():
+            sys.stderr.write("fake runtime on\n")
+            yield
+            sys.stderr.write("fake runtime off\n")
+        return shims()
 
     def patch_points(self, target):
         def build(native, active):

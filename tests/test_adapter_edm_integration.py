@@ -15,6 +15,7 @@ import stomax.grid
 import stomax.plugins
 from stomax.noise import remove_mean
 from stomax_adapters import _upstream
+import upstream_models
 from stomax_adapters import edm as edm_mod
 
 pytestmark = pytest.mark.integration
@@ -65,7 +66,7 @@ def edm(request):
     from conftest import upstream_repo
 
     root = upstream_repo("edm")
-    model, nodes_dist, info = _upstream.build_model(root, _upstream.tiny_args("edm", timesteps=1000))
+    model, nodes_dist, info = upstream_models.build_model(root, upstream_models.tiny_args("edm", timesteps=1000))
     yield root, model, nodes_dist, info
     _upstream.forget_checkout(root)  # later tests importing `qm9` must not get this copy by accident
 
@@ -124,8 +125,8 @@ def test_other_samplers_per_step_are_the_family_formula(edm, name):
     torch.manual_seed(2)
     noise = model.sample_combined_position_feature_noise(3, zt.shape[1], nm)
     eps = model.phi(zt, t, nm, em, None)
-    mu_t, sg_t = edm_mod.ADAPTER.schedule_of(model, t)
-    mu_s, sg_s = edm_mod.ADAPTER.schedule_of(model, s)
+    mu_t, sg_t = edm_mod.ADAPTER.schedule(model, t)
+    mu_s, sg_s = edm_mod.ADAPTER.schedule(model, s)
     mu_t, sg_t, mu_s, sg_s = (v.view(3, 1, 1) for v in (mu_t, sg_t, mu_s, sg_s))
     want = smp.step(zt, eps, mu_t, sg_t, mu_s, sg_s, noise) * nm
     want = torch.cat([remove_mean(want[..., :3], nm), want[..., 3:]], 2)
@@ -142,7 +143,7 @@ def test_other_samplers_per_step_are_the_family_formula(edm, name):
 def test_default_full_chain_tamed_matches_native(edm):
     _, model, _, _ = edm
     root = edm[0]
-    m, _, _ = _upstream.build_model(root, _upstream.tiny_args("edm", timesteps=1000), seed=1)
+    m, _, _ = upstream_models.build_model(root, upstream_models.tiny_args("edm", timesteps=1000), seed=1)
     tame(m)
     nm, em = batch()
     torch.manual_seed(4)
@@ -185,7 +186,7 @@ def test_n_steps_option_stays_on_the_lattice(edm):
 
 def test_geom_style_model_without_charges(edm):
     root = edm[0]
-    m, _, info = _upstream.build_model(root, _upstream.tiny_args("edm", "geom", timesteps=20))
+    m, _, info = upstream_models.build_model(root, upstream_models.tiny_args("edm", "geom", timesteps=20))
     assert not m.include_charges and m.in_node_nf == len(info["atom_decoder"])
     nm, em = batch()
     torch.manual_seed(0)
@@ -204,16 +205,16 @@ def test_geom_style_model_without_charges(edm):
 
 def test_bench_methods_on_an_upstream_model_dir(edm, tmp_path):
     root = edm[0]
-    args = _upstream.tiny_args("edm", timesteps=20)
-    m, _, _ = _upstream.build_model(root, args, seed=3)
-    _upstream.save_model_dir(m, args, tmp_path / "model")
+    args = upstream_models.tiny_args("edm", timesteps=20)
+    m, _, _ = upstream_models.build_model(root, args, seed=3)
+    upstream_models.save_model_dir(m, args, tmp_path / "model")
     ad = edm_mod.ADAPTER
     loaded = ad.load_model(tmp_path / "model", checkout=root)
     for k, v in m.state_dict().items():
-        assert torch.equal(v, loaded.state_dict()[k])
-    tame(loaded)  # a random EGNN is chaotic: batch-size round-off would grow over the chain
-    smp = stomax.sampler("stomax", rng="per_molecule", seed=5)
-    a = ad.sample_molecules(loaded, 5, smp, seed=5, batch_size=5)
+        assert torch.equal(v, loaded.module.state_dict()[k])
+    tame(loaded.module)  # a random EGNN is chaotic: batch-size round-off would grow over the chain
+    smp = stomax.sampler("stomax")
+    a = ad.sample_molecules(loaded, 5, smp, seed=5, batch_size=5)  # rng="per_molecule": the default
     b = ad.sample_molecules(loaded, 3, smp, seed=5, first_index=2, batch_size=2)
     assert a["positions"].shape == (5, 29, 3) and a["positions"].dtype == np.float32
     assert a["atom_types"].dtype == np.int64 and a["node_mask"].dtype == bool
@@ -230,7 +231,7 @@ def test_n_steps_500_equals_edms_own_strided_sampler(edm):
     """``n_steps=500`` on T=1000 is the strided lattice grid: it reproduces EDM run with
     ``model.T = 500`` (its own 500-step sampler on the 1000-entry table)."""
     root = edm[0]
-    m, _, _ = _upstream.build_model(root, _upstream.tiny_args("edm", timesteps=1000), seed=1)
+    m, _, _ = upstream_models.build_model(root, upstream_models.tiny_args("edm", timesteps=1000), seed=1)
     tame(m)
     nm, em = batch()
     m.T = 500
@@ -247,9 +248,9 @@ def test_n_steps_500_equals_edms_own_strided_sampler(edm):
 
 
 def test_hooks_drive_the_generic_loop(edm):
-    """``predict_eps`` / ``schedule`` hooks: stomax's own loop (``core.sample_loop``) runs on
+    """``predict_eps`` / ``schedule`` hooks: stomax's own loop (``stomax.loop.sample``) runs on
     EDM's network and schedule, on the 1/T lattice."""
-    from stomax.core import sample_loop
+    from stomax import loop
     from stomax.noise import GlobalNoise
 
     _, model, _, _ = edm
@@ -257,8 +258,10 @@ def test_hooks_drive_the_generic_loop(edm):
     torch.manual_seed(0)
     x_T = model.sample_combined_position_feature_noise(3, 6, nm)
     grid = [t / 1000 for t in stomax.grid.lattice_grid(1000, 10)]
-    x = sample_loop(model, x_T, grid, stomax.sampler("stomax"), GlobalNoise(), node_mask=nm,
-                    context={"edge_mask": em, "context": None})
+    chain = loop.Chain(model, stomax.sampler("stomax"), noise=lambda like: GlobalNoise()(like, nm, 3),
+                       context={"node_mask": nm, "edge_mask": em, "context": None},
+                       project=loop.masked_projection(nm, 3))
+    x = loop.sample(chain, x_T, grid)
     assert x.shape == x_T.shape and torch.isfinite(x).all()
     mu, sigma = stomax.plugins.get_plugin_manager().hook.schedule(model=model, t=0.5)
     assert abs(mu.item() ** 2 + sigma.item() ** 2 - 1) < 1e-5

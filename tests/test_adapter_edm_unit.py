@@ -223,11 +223,11 @@ def test_per_molecule_noise_does_not_depend_on_the_batch(fake):
     nm, em = _batch(4, 5)
     nm[:] = 1
     em = (nm.view(4, 5, 1) * nm.view(4, 1, 5) * (1 - torch.eye(5, dtype=nm.dtype))).view(-1, 1)
-    s = stomax.sampler("stomax", rng="per_molecule", seed=7)
-    with stomax.use(model, s) as active:
+    s = stomax.sampler("stomax")
+    with stomax.use(model, s, rng="per_molecule", seed=7) as active:
         big, _ = model.sample(4, 5, nm, em, None)
         assert active.molecules_seen == 4
-    with stomax.use(model, s) as active:
+    with stomax.use(model, s, rng="per_molecule", seed=7) as active:
         active.molecules_seen = 2
         part, _ = model.sample(2, 5, nm[:2], em[:50], None)
     assert torch.allclose(big[2:], part, atol=1e-12)

@@ -14,6 +14,8 @@ import torch
 import stomax
 from stomax_adapters import _bfn_common as bfn
 from stomax_adapters import geobfn
+from stomax.loop import eps_from_x0
+from stomax.samplers import Coefficients
 
 pytestmark = pytest.mark.integration
 
@@ -145,11 +147,13 @@ def test_default_per_step_from_native_states(upstream):
     for i in range(steps):
         x_t, h_t, x0, k_hat = states[i]
         t, s = grid[i], grid[i + 1]
-        c = (*bfn.bfn_schedule(t, 0.001), *bfn.bfn_schedule(s, 0.001))
-        x_s = bfn.family_update(sampler, x_t, x0, t, s, *c, noises[i][0], project=proj, clamp_sender=10.0)
-        h0 = geobfn._charge_x0(m, k_hat)
-        hc = (*bfn.bfn_schedule(t, 0.15), *bfn.bfn_schedule(s, 0.15))
-        h_s = bfn.family_update(sampler, h_t, h0, t, s, *hc, noises[i][1])
+        # the patched step's own pieces: the adapter's schedule, native's sender clamp, the family step
+        c = Coefficients(*geobfn.ADAPTER.schedule(m, t), *geobfn.ADAPTER.schedule(m, s))
+        state, x0_all = torch.cat([x_t, h_t], 1), torch.cat([x0, geobfn._charge_x0(m, k_hat)], 1)
+        z = bfn.clamp_sender(proj)(torch.cat(noises[i], 1), x0_all, c, sampler)
+        eps = eps_from_x0(state, x0_all, c.mu_t, c.sigma_t)
+        out = sampler.step(state, eps, c.mu_t, c.sigma_t, c.mu_s, c.sigma_s, z, x0_hat=x0_all, t=t, s=s)
+        x_s, h_s = out[:, :3], out[:, 3:]
         x_next, h_next = states[i + 1][0], states[i + 1][1]
         x_s = proj(torch.clamp(x_s, -10, 10))
         rel = float((x_s - x_next).abs().max()) / max(1.0, float(x_next.abs().max()))
@@ -232,14 +236,12 @@ def test_load_model_and_sample_molecules(upstream, tmp_path):
     a = geobfn.ADAPTER
     model = a.load_model(exp, checkout=repo)
     for k, v in m.state_dict().items():
-        assert torch.equal(model.state_dict()[k], v)
-    out = a.sample_molecules(model, 5, stomax.sampler("stomax", rng="per_molecule", seed=3),
-                             batch_size=2, first_index=10)
+        assert torch.equal(model.module.state_dict()[k], v)
+    out = a.sample_molecules(model, 5, stomax.sampler("stomax"), seed=3, batch_size=2, first_index=10)
     assert out["positions"].shape[0] == 5 and out["positions"].dtype == np.float32
     assert out["atom_types"].dtype == np.int64 and out["node_mask"].dtype == bool
     assert out["atom_types"].max() < 5 and out["node_mask"].sum(1).min() >= 3
-    again = a.sample_molecules(model, 5, stomax.sampler("stomax", rng="per_molecule", seed=3),
-                               batch_size=5, first_index=10)
+    again = a.sample_molecules(model, 5, stomax.sampler("stomax"), seed=3, batch_size=5, first_index=10)
     np.testing.assert_allclose(out["positions"], again["positions"], atol=1e-5)  # batch-independent
     d = a.describe_model(model)
     assert len(d["checkpoint_sha256"]) == 64 and d["dataset"] == "qm9" and d["native_sample_steps"] == 5

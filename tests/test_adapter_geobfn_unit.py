@@ -13,7 +13,9 @@ import torch
 import stomax
 from stomax.errors import SamplerValueError, StomaxWarning
 from stomax_adapters import _bfn_common as bfn
-from stomax_adapters import geobfn
+from stomax_adapters import _upstream, geobfn
+from stomax.loop import eps_from_x0
+from stomax.samplers import Coefficients
 
 
 # ------------------------------------------------------------------------------ schedule
@@ -69,12 +71,16 @@ def test_bayesian_update_is_markov_posterior(sigma1, n):
 
 def test_eps_from_x0_is_zero_at_prior_and_roundtrips():
     x0 = torch.randn(5, 3, dtype=torch.float64)
-    assert torch.equal(bfn.eps_from_x0(torch.zeros(5, 3, dtype=torch.float64), x0, 0.0, 0.0),
+    assert torch.equal(eps_from_x0(torch.zeros(5, 3, dtype=torch.float64), x0, 0.0, 0.0),
                        torch.zeros(5, 3, dtype=torch.float64))
     mu, sig = bfn.bfn_schedule(0.3, 0.001)
     eps = torch.randn(5, 3, dtype=torch.float64)
     x_t = mu * x0 + sig * eps
-    assert torch.allclose(bfn.eps_from_x0(x_t, x0, mu, sig), eps, atol=1e-10)
+    assert torch.allclose(eps_from_x0(x_t, x0, mu, sig), eps, atol=1e-10)
+    # per-channel coefficient tensors (a [coordinates | charge] state): 0 only where sigma_t = 0
+    both = torch.tensor([[mu, 0.0]], dtype=torch.float64), torch.tensor([[sig, 0.0]], dtype=torch.float64)
+    got = eps_from_x0(torch.cat([x_t[:, :1], x_t[:, :1]], 1), torch.cat([x0[:, :1], x0[:, :1]], 1), *both)
+    assert torch.allclose(got[:, 0], eps[:, 0], atol=1e-10) and torch.equal(got[:, 1], torch.zeros(5, dtype=torch.float64))
 
 
 # --------------------------------------------------------------------------- the t = 0 traps
@@ -92,15 +98,18 @@ def test_first_step_variances_at_prior():
 def test_first_step_sampler_policy():
     mu_s, sig_s = bfn.bfn_schedule(0.1, 0.001)
     ddim = stomax.sampler("ddim")
-    rep = bfn.first_step_sampler(ddim, True, 0.0, 0.0, mu_s, sig_s, "posterior")
+    at_prior = Coefficients(0.0, 0.0, mu_s, sig_s)
+    rep = bfn.first_step_rule({})(ddim, at_prior)
     assert rep.mean == "markov" and rep.var == "posterior"
-    assert bfn.first_step_sampler(ddim, False, 0.0, 0.0, mu_s, sig_s, "posterior") is ddim
+    later = Coefficients(*bfn.bfn_schedule(0.1, 0.001), *bfn.bfn_schedule(0.2, 0.001))
+    stomax_sde = stomax.sampler("stomax")
+    assert bfn.first_step_rule({})(stomax_sde, later) is stomax_sde  # variance > 0: kept
     native = stomax.sampler("default")
-    assert bfn.first_step_sampler(native, True, 0.0, 0.0, mu_s, sig_s, "posterior") is native
+    assert bfn.first_step_rule({})(native, at_prior) is native
     with pytest.warns(StomaxWarning, match="never moves"):
-        assert bfn.first_step_sampler(ddim, True, 0.0, 0.0, mu_s, sig_s, "family") is ddim
+        assert bfn.first_step_rule({"first_step": "family"})(ddim, at_prior) is ddim
     with pytest.raises(SamplerValueError):
-        bfn.first_step_sampler(ddim, True, 0.0, 0.0, mu_s, sig_s, "nonsense")
+        bfn.first_step_rule({"first_step": "nonsense"})
 
 
 # a stand-in "bfn4MolEGNN" (no checkout): an equivariant exact-Gaussian x0 predictor
@@ -213,13 +222,13 @@ def test_exact_gaussian_variance_markov_sde():
 
 def test_per_molecule_rng_is_batch_independent():
     m = _FakeBFN()
-    s = stomax.sampler("stomax", rng="per_molecule", seed=7)
+    s = stomax.sampler("stomax")
     seg_a = torch.tensor([0] * 4 + [1] * 6)
-    with stomax.use(m, s) as act:
+    with stomax.use(m, s, rng="per_molecule", seed=7) as act:
         act.molecules_seen = 5
         a = m(10, None, sample_steps=10, segment_ids=seg_a)[-1][0]
     seg_b = torch.tensor([0] * 6)
-    with stomax.use(m, s) as act:
+    with stomax.use(m, s, rng="per_molecule", seed=7) as act:
         act.molecules_seen = 6
         b = m(6, None, sample_steps=10, segment_ids=seg_b)[-1][0]
     assert torch.allclose(a[4:], b, atol=1e-6)
@@ -247,7 +256,9 @@ def test_clamp_sender_reproduces_clamped_bayesian_update():
     x0 = proj(torch.randn(6, 3, dtype=torch.float64))
     z = torch.randn(6, 3, dtype=torch.float64)
     c = (*bfn.bfn_schedule(t, s1), *bfn.bfn_schedule(u, s1))
-    out = bfn.family_update(stomax.sampler("default"), x_t, x0, t, u, *c, z, project=proj, clamp_sender=10.0)
+    native = stomax.sampler("default")
+    noise = bfn.clamp_sender(proj)(z, x0, Coefficients(*c), native)
+    out = native.step(x_t, torch.zeros_like(x0), *c, noise, x0_hat=x0, t=t, s=u)
     rho_t, rho_s = s1 ** (-2 * t), s1 ** (-2 * u)
     alpha = rho_s - rho_t
     y = proj(torch.clamp(x0 + z / math.sqrt(alpha), -10, 10))
@@ -262,19 +273,39 @@ def test_clamp_sender_reproduces_clamped_bayesian_update():
 def test_torch_scatter_standin_matches_reference():
     x = torch.randn(7, 3)
     idx = torch.tensor([0, 0, 1, 2, 2, 2, 1])
-    mean = bfn._scatter_mean(x, idx, dim=0)
+    with _upstream.stand_ins(["torch_scatter"]) as names:
+        import torch_scatter
+        mean = torch_scatter.scatter_mean(x, idx, dim=0)
+        total = torch_scatter.scatter_add(x, idx, dim=0)
+        peak, _ = torch_scatter.scatter_max(x, idx, dim=0)
     for k in range(3):
         assert torch.allclose(mean[k], x[idx == k].mean(0), atol=1e-6)
-    assert torch.allclose(bfn._scatter_sum(x, idx, dim=0)[2], x[idx == 2].sum(0), atol=1e-6)
-    assert torch.allclose(bfn._scatter(x, idx, 0, reduce="max")[1], x[idx == 1].max(0).values)
+    assert torch.allclose(total[2], x[idx == 2].sum(0), atol=1e-6)
+    assert torch.allclose(peak[1], x[idx == 1].max(0).values)
+    if names:  # a stand-in lives for its block only
+        assert "torch_scatter" not in sys.modules
 
 
 def test_cuda_linspace_on_cpu():
-    with bfn.cuda_linspace_on_cpu():
+    original = torch.linspace
+    with _upstream.cuda_on_cpu(), _upstream.cuda_on_cpu():  # nested blocks: one shim
         if not torch.cuda.is_available():
             assert torch.linspace(-2, 2, 16, device="cuda:0").device.type == "cpu"
-    assert not getattr(torch.linspace, "__stomax_cpu__", False)
-    assert bfn.cuda_to_cpu("cuda") == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert torch.linspace is original
+    assert _upstream.cuda_to_cpu("cuda") == ("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def test_trusted_torch_load_and_matplotlib_compat_are_scoped(tmp_path):
+    original = torch.load
+    torch.save({"a": 1}, tmp_path / "x.pt")
+    with _upstream.trusted_torch_load():
+        assert torch.load(tmp_path / "x.pt") == {"a": 1}
+    assert torch.load is original
+    from mpl_toolkits.mplot3d import Axes3D
+    had = hasattr(Axes3D, "w_xaxis")
+    with _upstream.matplotlib_compat():
+        assert hasattr(Axes3D, "w_xaxis")
+    assert hasattr(Axes3D, "w_xaxis") == had
 
 
 def test_adapter_metadata_and_registry():
@@ -326,13 +357,14 @@ def test_predict_eps_and_schedule_hooks():
 
     hook = get_plugin_manager().hook
     m = _FakeBFN()
-    assert hook.schedule(model=m, t=0.4) == pytest.approx(bfn.bfn_schedule(0.4, 0.001))
+    mu, sigma = hook.schedule(model=m, t=0.4)  # per channel of [coordinates | charge]
+    assert mu.shape == (1, 4) and mu[0, 0].item() == pytest.approx(bfn.bfn_schedule(0.4, 0.001)[0])
+    assert sigma[0, 3].item() == pytest.approx(bfn.bfn_schedule(0.4, 0.15)[1])
     torch.manual_seed(0)
     seg = torch.tensor([0] * 4 + [1] * 6)
-    x_t = m.zero_center_of_mass(torch.randn(10, 3), seg) * 0.3
-    ctx = {"edge_index": None, "segment_ids": seg}
-    eps = hook.predict_eps(model=m, x_t=x_t, t=0.4, context=ctx)
-    x0 = ctx["x0_hat"][0]
-    mu, sig = bfn.bfn_schedule(0.4, 0.001)
-    assert torch.allclose(mu * x0 + sig * eps, x_t, atol=1e-5)
-    assert geobfn.schedule(model=object(), t=0.4) is None and geobfn.predict_eps(object(), x_t, 0.4, {}) is None
+    x_t = torch.cat([m.zero_center_of_mass(torch.randn(10, 3), seg) * 0.3, torch.randn(10, 1) * 0.1], 1)
+    pred = hook.predict_eps(model=m, x_t=x_t, t=0.4, context={"edge_index": None, "segment_ids": seg})
+    assert pred.eps is None and pred.x0.shape == (10, 4)
+    eps = eps_from_x0(x_t, pred.x0, mu, sigma)
+    assert torch.allclose(mu.float() * pred.x0 + sigma.float() * eps, x_t, atol=1e-5)
+    assert hook.schedule(model=object(), t=0.4) is None

@@ -25,15 +25,16 @@ B, N = 2, 5
 def models():
     from conftest import upstream_repo
     from stomax_adapters import _upstream
+    import upstream_models
 
     repo = upstream_repo("unigem")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     out = {}
     for head in (1, 0):  # with UniGEM's atom-type head (+ property head), and the charge BFN
-        args = _upstream.tiny_args("unigem", nf=16, n_layers=2, bfn_schedule=1, atom_type_pred=head,
+        args = upstream_models.tiny_args("unigem", nf=16, n_layers=2, bfn_schedule=1, atom_type_pred=head,
                                    property_pred=head)
-        out[head] = _upstream.build_model(repo, args, flavour="unigem")[0]
+        out[head] = upstream_models.build_model(repo, args, flavour="unigem")[0]
     yield out
     torch.set_num_threads(threads)
 
@@ -48,7 +49,8 @@ def _masks():
 def _native(model, method, steps, seed):
     node_mask, edge_mask = _masks()
     torch.manual_seed(seed)
-    with torch.no_grad(), bfn.cuda_linspace_on_cpu():  # upstream's gaussian_basis uses cuda:0
+    from stomax_adapters import _upstream
+    with torch.no_grad(), _upstream.cuda_on_cpu():  # upstream's gaussian_basis uses cuda:0
         return getattr(model, method)(B, N, node_mask, edge_mask, None, sample_steps=steps)
 
 
@@ -150,7 +152,7 @@ def test_refusals_and_other_samplers(models):
         traj, _ = _patched(m, "sample_bfn", 12, 0, name, **kw)
         assert torch.isfinite(traj[-1][0]).all()
         assert not math.isnan(float(traj[-1][1].float().sum()))
-    traj, _ = _patched(m, "sample_bfn", 6, 0, stomax.sampler("stomax", rng="per_molecule", seed=1))
+    traj, _ = _patched(m, "sample_bfn", 6, 0, stomax.sampler("stomax"), rng="per_molecule")
     assert len(traj) == 7
 
 
@@ -159,17 +161,17 @@ def test_sample_molecules_bfn(models, tmp_path):
     arrays in the bench format, every molecule of each batch kept, batch-independent seeds."""
     import numpy as np
 
-    from stomax_adapters import _upstream
+    import upstream_models
     from stomax_adapters.unigem import ADAPTER
 
     m = models[1]
-    args = _upstream.tiny_args("unigem", nf=16, n_layers=2, bfn_schedule=1)
-    _upstream.save_model_dir(m, args, tmp_path / "model")
+    args = upstream_models.tiny_args("unigem", nf=16, n_layers=2, bfn_schedule=1)
+    upstream_models.save_model_dir(m, args, tmp_path / "model")
     from conftest import upstream_repo
     loaded = ADAPTER.load_model(tmp_path / "model", checkout=upstream_repo("unigem"))
-    s = stomax.sampler("stomax", rng="per_molecule", seed=1)
-    a = ADAPTER.sample_molecules(loaded, 3, s, n_steps=4, batch_size=2)
-    b = ADAPTER.sample_molecules(loaded, 3, s, n_steps=4, batch_size=3)
+    s = stomax.sampler("stomax")
+    a = ADAPTER.sample_molecules(loaded, 3, s, n_steps=4, batch_size=2, seed=1)
+    b = ADAPTER.sample_molecules(loaded, 3, s, n_steps=4, batch_size=3, seed=1)
     assert a["positions"].shape[0] == 3 and a["positions"].dtype == np.float32
     assert a["node_mask"].dtype == bool and a["atom_types"].dtype == np.int64
     assert (a["node_mask"].sum(1) > 0).all()

@@ -134,7 +134,7 @@ def test_bench_writes_shards_manifests_and_reports(tmp_path):
               "molecule_seeds", "env", "timing", "samples_sha256"):
         assert k in m
     assert m["model_info"]["checkpoint_sha256"] == "fake-checkpoint-v1"
-    assert m["cell"]["sampler_config"]["rng"] == "per_molecule"
+    assert m["noise"] == "per_molecule" and "rng" not in m["cell"]["sampler_config"]
     assert len(m["molecule_seeds"]) == m["count"]
     md = (out / "results.md").read_text()
     assert "30 molecules x 2 seeds" in md and "20 steps" in md and "CPU" in md
@@ -453,11 +453,12 @@ def test_bench_on_an_upstream_edm_model_dir(tmp_path):
     """``stomax bench --model edm:DIR`` on a tiny random-weight EDM saved in EDM's own layout."""
     from conftest import upstream_repo
     from stomax_adapters import _upstream
+    import upstream_models
 
     root = upstream_repo("edm")
-    args = _upstream.tiny_args("edm", timesteps=20)
-    model, _, _ = _upstream.build_model(root, args, seed=3)
-    model_dir = _upstream.save_model_dir(model, args, tmp_path / "model")
+    args = upstream_models.tiny_args("edm", timesteps=20)
+    model, _, _ = upstream_models.build_model(root, args, seed=3)
+    model_dir = upstream_models.save_model_dir(model, args, tmp_path / "model")
     try:
         out = tmp_path / "out"
         res = CliRunner().invoke(bench_command, [

@@ -66,7 +66,8 @@ def test_patch_script_then_unpatch_byte_identical(env, repo):
     res = script(repo)
     assert res.stdout.strip() == "interp(p_prime=0.25)", res.stderr
     assert "samples with interp(p_prime=0.25)" in res.stderr
-    assert res.stderr.count("fake prepare_runtime") == 1  # once, before the module's imports
+    assert res.stderr.count("fake runtime on") == 1  # once, before the module's imports
+    assert res.stderr.index("fake runtime on") < res.stderr.index("samples with")
     checkout.unpatch(repo)
     assert (repo / "fakerepo/model.py").read_bytes() == before
     assert git_clean(repo) == []
@@ -131,7 +132,7 @@ def test_run_patches_one_command_only(env, repo, capfd):
     out = capfd.readouterr()
     assert code == 0 and out.out.strip() == "stomax", out.err
     assert "samples with stomax options={'n_steps': 3}" in out.err
-    assert out.err.count("fake prepare_runtime") == 1
+    assert out.err.count("fake runtime on") == 1
     assert git_clean(repo) == [] and not (repo / ".stomax-patch").exists()
     assert script(repo).stdout.strip() == "native"
     out = subprocess.run([sys.executable, "-m", "stomax", "run", "--repo", "edm", "--sampler", "stomx", "--",

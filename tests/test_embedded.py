@@ -99,7 +99,9 @@ def test_predict_eps_shape_and_e3_equivariance():
 
 
 def test_hooks_answer_for_embedded_model_only():
-    from stomax_adapters import embedded as plugin
+    from stomax.plugins import AdapterPlugin
+    from stomax_adapters import embedded
+    plugin = AdapterPlugin(embedded.ADAPTER)  # what the registry registers for the entry point
     model = _small_model()
     z = torch.randn(2, 5, 9)
     eps = plugin.predict_eps(model=model, x_t=z, t=0.5, context={"node_mask": None})
@@ -108,7 +110,7 @@ def test_hooks_answer_for_embedded_model_only():
     assert math.isclose(float(mu) ** 2 + float(sigma) ** 2, 1.0, rel_tol=1e-6)
     assert plugin.predict_eps(model=object(), x_t=z, t=0.5, context={}) is None
     assert plugin.schedule(model=object(), t=0.5) is None
-    assert plugin.ADAPTER.claims(model) and not plugin.ADAPTER.claims(object())
+    assert embedded.ADAPTER.claims(model) and not embedded.ADAPTER.claims(object())
 
 
 # ----------------------------------------------------------------------------- sampling
@@ -169,7 +171,7 @@ def test_use_patches_model_sample_and_restores():
 
 
 def test_registered_through_entry_point_and_generic_loop():
-    from stomax.core import sample_loop
+    from stomax import loop
     from stomax.noise import PerMoleculeNoise
     from stomax.plugins import get_adapter, get_plugin_manager
     import stomax
@@ -182,8 +184,9 @@ def test_registered_through_entry_point_and_generic_loop():
     noise = PerMoleculeNoise(0, [0, 1])
     mask = torch.ones(2, 6, dtype=torch.bool)
     x_T = noise(torch.empty(2, 6, 9), mask, 3)
-    x = sample_loop(model, x_T, [1.0, 0.75, 0.5, 0.25, 0.0], stomax.sampler("ddim"), noise,
-                    node_mask=mask)
+    chain = loop.Chain(model, stomax.sampler("ddim"), noise=lambda like: noise(like, mask, 3),
+                       context={"node_mask": mask}, project=loop.masked_projection(mask, 3))
+    x = loop.sample(chain, x_T, [1.0, 0.75, 0.5, 0.25, 0.0])
     assert x.shape == (2, 6, 9) and torch.isfinite(x).all()
     assert torch.allclose(x[..., :3].sum(1), torch.zeros(2, 3), atol=1e-4)
 

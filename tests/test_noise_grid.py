@@ -3,7 +3,7 @@ import pytest
 import torch
 
 import stomax
-from stomax.core import StepState, reverse_step
+from stomax.loop import masked_projection
 from stomax.errors import SamplerValueError
 from stomax.grid import check_grid, check_snr_increasing, lattice_grid
 from stomax.noise import GlobalNoise, PerMoleculeNoise, remove_mean
@@ -40,13 +40,13 @@ def test_different_seeds_differ():
     assert not torch.equal(a, b)
 
 
-def test_reverse_step_keeps_mask_and_com():
+def test_step_then_projection_keeps_mask_and_com():
     torch.manual_seed(0)
     m = masks([4, 2], 5)
     x = remove_mean(torch.randn(2, 5, 6) * m[..., None], m, 3)
     eps = remove_mean(torch.randn(2, 5, 6) * m[..., None], m, 3)
     z = GlobalNoise()(x, m)
-    out = reverse_step(StepState(x, m, 3), eps, Coefficients(0.6, 0.8, 0.8, 0.6), z, stomax.sampler("stomax"))
+    out = masked_projection(m, 3)(stomax.sampler("stomax").step(x, eps, 0.6, 0.8, 0.8, 0.6, z))
     assert (out[~m] == 0).all()
     assert out[..., :3].sum(1).abs().max() < 1e-5
 

@@ -7,13 +7,13 @@ from click.testing import CliRunner
 import stomax
 from stomax import plugins
 from stomax.cli import cli
-from stomax.core import StepState, reverse_step
+from stomax.loop import StepState
 from stomax.hookspecs import hookimpl
-from stomax.samplers import Coefficients, Sampler, SamplerSpec
+from stomax.samplers import Coefficients, Sampler, SamplerSpec, StepOutput
 
 
 def test_builtins_are_registered_through_the_entry_point_group():
-    eps = {ep.name: ep.value for ep in metadata.entry_points(group="stomax")}
+    eps = {ep.name: ep.value for ep in metadata.entry_points(group="stomax.samplers")}
     assert eps.get("samplers") == "stomax.samplers"
     pm = plugins.get_plugin_manager()
     assert pm.get_plugin("samplers") is stomax.samplers
@@ -36,7 +36,7 @@ class HalfwayPlugin:
     def step(self, state, eps_hat, coeffs, noise, sampler):
         if sampler.name != "halfway":
             return None
-        return state.x_t * sampler.params["scale"]
+        return StepOutput(state.x_t * sampler.params["scale"], state.x_t)
 
 
 def test_third_party_sampler_plugin():
@@ -45,12 +45,14 @@ def test_third_party_sampler_plugin():
     try:
         s = stomax.sampler("halfway", scale=0.25)
         x = torch.ones(1, 3, 3)
-        out = reverse_step(StepState(x, None, 0), torch.zeros_like(x), Coefficients(0.5, 0.5, 0.6, 0.4), None, s)
-        assert torch.equal(out, x * 0.25)
+        hook = plugins.hooks().step
+        out = hook(state=StepState(x), eps_hat=torch.zeros_like(x), coeffs=Coefficients(0.5, 0.5, 0.6, 0.4),
+                   noise=None, sampler=s)
+        assert torch.equal(out.x_s, x * 0.25)
         # built-in samplers still go through the built-in step
-        out = reverse_step(StepState(x, None, 0), torch.zeros_like(x), Coefficients(0.5, 0.5, 0.6, 0.4), None,
-                           stomax.sampler("ddim"))
-        assert torch.allclose(out, x * 0.6 / 0.5)
+        out = hook(state=StepState(x), eps_hat=torch.zeros_like(x), coeffs=Coefficients(0.5, 0.5, 0.6, 0.4),
+                   noise=None, sampler=stomax.sampler("ddim"))
+        assert torch.allclose(out.x_s, x * 0.6 / 0.5)
         r = CliRunner().invoke(cli, ["samplers"])
         assert "halfway" in r.output and "scale: factor" in r.output
     finally:

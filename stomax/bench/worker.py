@@ -131,6 +131,7 @@ def sample_shard(adapter, model, task: dict, *, progress: Callable[[int], None] 
         "seed": ref.seed,
         "first_index": ref.first_index,
         "count": ref.count,
+        "noise": "per_molecule",
         "seed_rule": "per-molecule generator seeded with stomax.noise.molecule_seed(seed, index)",
         "molecule_seeds": [molecule_seed(ref.seed, i) for i in idx],
         "batch_size": int(task["batch_size"]),
