@@ -17,7 +17,34 @@ LAZY_COMMANDS = {
     "bench": "stomax.bench.cli:bench_command",
 }
 
-REPOS = ("edm", "unigem", "geobfn")
+class AdapterName(click.ParamType):
+    """``--repo NAME``: any registered adapter with an upstream checkout to patch (the choices
+    come from the registry, so a third-party adapter package is offered like the built-ins)."""
+
+    name = "adapter"
+
+    def choices(self) -> list[str]:
+        from .plugins import adapters
+
+        return sorted(n for n, a in adapters().items() if a.module_file)
+
+    def get_metavar(self, param, ctx=None):  # click >= 8.2 passes ctx
+        return "[" + "|".join(self.choices()) + "]"
+
+    def convert(self, value, param, ctx):
+        names = self.choices()
+        if value not in names:
+            self.fail(f"{value!r} is not a registered adapter with a checkout; choose from {', '.join(names)} "
+                      "(`stomax adapters` lists them)", param, ctx)
+        return value
+
+    def shell_complete(self, ctx, param, incomplete):
+        from click.shell_completion import CompletionItem
+
+        return [CompletionItem(n) for n in self.choices() if n.startswith(incomplete)]
+
+
+REPO = AdapterName()
 
 
 class LazyGroup(click.Group):
@@ -88,7 +115,7 @@ def _params(values):
 
 
 @cli.command("patch")
-@click.option("--repo", type=click.Choice(REPOS), required=True, help="Which upstream codebase.")
+@click.option("--repo", type=REPO, required=True, help="Which upstream codebase (a registered adapter).")
 @click.option("--path", "path", type=click.Path(file_okay=False), required=True, help="Checkout root.")
 @click.option("--sampler", default="stomax", show_default=True, help="Sampler name (see `stomax samplers`).")
 @click.option("--param", "params", multiple=True, metavar="K=V", help="Sampler parameter or adapter option.")
@@ -132,7 +159,7 @@ def status_command(path, as_json):
 
 
 @cli.command("run", context_settings={"ignore_unknown_options": True, "allow_interspersed_args": False})
-@click.option("--repo", type=click.Choice(REPOS), required=True)
+@click.option("--repo", type=REPO, required=True, help="Which upstream codebase (a registered adapter).")
 @click.option("--sampler", default="stomax", show_default=True)
 @click.option("--param", "params", multiple=True, metavar="K=V")
 @click.argument("command", nargs=-1, type=click.UNPROCESSED, required=True)

@@ -17,8 +17,6 @@ from pathlib import Path
 from .grid import BenchConfigError, Cell, canonical, config_hash
 from .store import ShardRef
 
-#: adapters whose models come from an upstream checkout (``--model NAME:PATH``)
-UPSTREAM_ADAPTERS = ("edm", "unigem", "geobfn")
 DEFAULT_SHARD_SIZE = 100
 
 
@@ -41,26 +39,41 @@ class ModelSpec:
 
 
 def parse_model(text: str, checkout: str | None = None) -> ModelSpec:
-    """Parse ``--model``; the checkout defaults to ``STOMAX_<NAME>_REPO``."""
+    """Parse ``--model NAME[:PATH]``: NAME is a registered adapter, PATH its model directory or
+    checkpoint (a relative PATH is looked up in the current folder, then in the checkout); the
+    checkout defaults to ``STOMAX_<NAME>_REPO``."""
+    from ..plugins import adapters
+
     text = (text or "embedded").strip()
     name, sep, path = text.partition(":")
     name = name.strip().lower()
     if not name:
         raise BenchConfigError(f"--model {text!r}: expected embedded or NAME:PATH")
-    if name in UPSTREAM_ADAPTERS and not path:
+    table = adapters()
+    if name not in table:
+        raise BenchConfigError(f"--model {text!r}: no adapter named {name!r}; registered adapters: "
+                               f"{', '.join(sorted(table))} (`stomax adapters` lists them)")
+    upstream = bool(table[name].module_file)  # models that come from an upstream checkout
+    if upstream and not path:
         raise BenchConfigError(
             f"--model {name} needs the model directory: --model {name}:PATH, PATH being the "
             f"upstream output directory with the trained weights (and --checkout DIR or "
             f"STOMAX_{name.upper()}_REPO for the repository root)")
-    resolved = str(Path(path).expanduser().resolve()) if path else None
-    if resolved is not None and not Path(resolved).exists():
-        raise BenchConfigError(f"--model {text!r}: {resolved} does not exist")
-    if checkout is None and name != "embedded":
+    if checkout is None and upstream:
         checkout = os.environ.get(f"STOMAX_{name.upper()}_REPO") or None
     if checkout is not None:
         checkout = str(Path(checkout).expanduser().resolve())
         if not Path(checkout).is_dir():
             raise BenchConfigError(f"--checkout {checkout} is not a directory")
+    resolved = None
+    if path:
+        p = Path(path).expanduser()
+        cands = [p] if p.is_absolute() else [Path.cwd() / p] + ([Path(checkout) / p] if checkout else [])
+        found = next((c for c in cands if c.exists()), None)
+        if found is None:
+            raise BenchConfigError(f"--model {text!r}: {path} does not exist (looked in "
+                                   f"{' and '.join(str(c.parent.resolve()) for c in cands)})")
+        resolved = str(found.resolve())
     return ModelSpec(name, resolved, checkout)
 
 

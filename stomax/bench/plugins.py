@@ -44,7 +44,7 @@ def import_plugin(spec: str):
             module = importlib.import_module(spec)
         except ImportError as exc:
             raise BenchConfigError(f"--plugin {spec}: {exc}") from exc
-    pm = get_plugin_manager()
-    if not pm.is_registered(module):
-        pm.register(module, name=f"bench-plugin:{spec}")
+    from ..plugins import register_object
+
+    register_object(get_plugin_manager(), module, f"bench-plugin:{spec}")
     return module
