@@ -30,3 +30,13 @@ class NonFiniteError(StomaxError, FloatingPointError):
 
 class StomaxWarning(UserWarning):
     """A legal but questionable choice (e.g. StoMax with the posterior variance)."""
+
+
+class OutputError(StomaxError, OSError):
+    """A file or folder stomax must write cannot be written (read-only, full disk, missing
+    folder); the message names the path and the fix, and nothing half-written is left."""
+
+
+class InputFileError(StomaxError, ValueError):
+    """An input file (molecules, reference SMILES, plugin) cannot be used as given; the message
+    names the file and what is wrong with it."""

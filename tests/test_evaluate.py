@@ -297,15 +297,13 @@ def test_xyz_sdf_writers_roundtrip(tmp_path, sample):
 
 def test_malformed_files(tmp_path):
     good = "5\nmethane\n" + "".join(f"{s} {x} {y} {z}\n" for s, (x, y, z) in zip(*METHANE))
-    # truncated last block: earlier molecules still scored, the broken one invalid with a reason
+    # XYZ is positional: a truncated last block or a malformed atom line refuses the file, naming the line
     (tmp_path / "t.xyz").write_text(good + good + "5\ncut\nC 0 0 0\nH 0 0 1\n")
-    rep = evaluate_file(tmp_path / "t.xyz")
-    assert rep.metrics["n_molecules"] == 3 and rep.molecules[0].valid and rep.molecules[1].valid
-    assert not rep.molecules[2].valid and "truncated" in rep.molecules[2].reason
-    # a malformed atom line inside a block
+    with pytest.raises(MoleculeFileError, match=r"line 15: molecule 3 announces 5 atoms .*truncated"):
+        evaluate_file(tmp_path / "t.xyz")
     (tmp_path / "m.xyz").write_text(good + "3\nbad\nO 0 0 zero\nH 1 0 0\nH 0 1 0\n" + good)
-    rep = evaluate_file(tmp_path / "m.xyz")
-    assert [m.valid for m in rep.molecules] == [True, False, True] and "parse error" in rep.molecules[1].reason
+    with pytest.raises(MoleculeFileError, match=r"line 10: expected atom 1 of 3"):
+        evaluate_file(tmp_path / "m.xyz")
     # unknown element symbol
     (tmp_path / "u.xyz").write_text("2\nx\nXx 0 0 0\nH 0 0 1\n")
     assert "unknown element" in evaluate_file(tmp_path / "u.xyz").molecules[0].reason
@@ -320,17 +318,18 @@ def test_malformed_files(tmp_path):
     np.savez(tmp_path / "k.npz", coords=np.zeros((1, 2, 3)))
     with pytest.raises(MoleculeFileError, match="positions"):
         read_molecules(tmp_path / "k.npz")
-    # truncated SDF: the readable records survive
+    # truncated SDF: refused, naming the incomplete last record
     sdf = (FIX / "qm9_sample.sdf").read_text()
     (tmp_path / "t.sdf").write_text(sdf[: int(len(sdf) * 0.5)])
-    rep = evaluate_file(tmp_path / "t.sdf")
-    assert rep.metrics["n_molecules"] >= 2 and rep.molecules[0].valid and not rep.molecules[-1].valid
+    with pytest.raises(MoleculeFileError, match=r"record \d+ \(line \d+\).*truncated"):
+        evaluate_file(tmp_path / "t.sdf")
     with pytest.raises(MoleculeFileError, match="unknown molecule file type"):
         read_molecules(FIX / "qm9_edm_reference.json")
     with pytest.raises(FileNotFoundError):
         read_molecules(tmp_path / "nope.xyz")
     (tmp_path / "e.xyz").write_text("")
-    assert evaluate_file(tmp_path / "e.xyz").metrics["n_molecules"] == 0
+    with pytest.raises(MoleculeFileError, match="holds no molecules"):
+        evaluate_file(tmp_path / "e.xyz")
 
 
 # --------------------------------------------------------------------------- CLI
@@ -346,9 +345,14 @@ def test_cli_table_json_merge_and_errors(tmp_path):
     r = runner.invoke(eval_command, [str(FIX / "qm9_sample.npz"), "--json"])
     m = json.loads(r.output)
     assert all(k in m for k in KEYS) and m["n_molecules"] == 300
-    r2 = runner.invoke(eval_command, [str(FIX / "qm9_sample.npz"), str(FIX / "qm9_sample.npz"), "--json"])
-    m2 = json.loads(r2.output)
+    # a copy of the file (not the same file twice, which is refused) is merged, with a warning
+    import shutil
+
+    shutil.copy(FIX / "qm9_sample.npz", tmp_path / "copy.npz")
+    r2 = runner.invoke(eval_command, [str(FIX / "qm9_sample.npz"), str(tmp_path / "copy.npz"), "--json"])
+    m2 = json.loads(r2.stdout)
     assert m2["n_molecules"] == 600 and m2["uniqueness"] == pytest.approx(m["uniqueness"] / 2)
+    assert "identical contents" in r2.stderr
     ref = tmp_path / "ref.txt"
     ref.write_text("[H]C([H])([H])[H]\n")
     r3 = runner.invoke(eval_command, [str(FIX / "qm9_sample.xyz"), "--reference", str(ref), "--json",

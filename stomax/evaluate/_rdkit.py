@@ -154,7 +154,44 @@ def score_packed(data, n_jobs: int, min_parallel: int = 1500):
         return score_range(0, n, data)
 
 
+def _die_with_parent(parent_pid: int) -> None:
+    """Worker initializer: a scoring worker must not outlive the process that started it, also
+    when that one is SIGKILLed or OOM-killed (then no pool shutdown ever runs).  Linux: the
+    kernel sends SIGKILL when the parent dies (``PR_SET_PDEATHSIG``); everywhere: a daemon thread
+    exits the worker once its parent pid has changed (the worker was re-parented)."""
+    import os
+    import signal
+    import threading
+
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        PR_SET_PDEATHSIG = 1
+        libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+    except Exception:  # noqa: BLE001 - not Linux / no libc: the watchdog below still works
+        pass
+    if os.getppid() != parent_pid:  # the parent died before prctl took effect
+        os._exit(1)
+
+    def watch():
+        import time
+
+        while True:
+            time.sleep(WATCHDOG_SECONDS)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="stomax-parent-watchdog", daemon=True).start()
+
+
+#: how often a worker checks that its parent is alive (the fallback to PR_SET_PDEATHSIG)
+WATCHDOG_SECONDS = 1.0
+
+
 def _score_parallel(data, n, n_jobs, mp, ProcessPoolExecutor):
+    import os
+
     global _SHARED
 
     n_chunks = max(n_jobs * 4, 1)
@@ -165,13 +202,15 @@ def _score_parallel(data, n, n_jobs, mp, ProcessPoolExecutor):
         # Workers inherit the job arrays copy-on-write: only ranges travel.
         _SHARED = data
         try:
-            with ProcessPoolExecutor(max_workers=n_jobs, mp_context=mp.get_context("fork")) as ex:
+            with ProcessPoolExecutor(max_workers=n_jobs, mp_context=mp.get_context("fork"),
+                                     initializer=_die_with_parent, initargs=(os.getpid(),)) as ex:
                 futs = [ex.submit(score_range, a, b) for a, b in ranges]
                 results = [f.result() for f in futs]
         finally:
             _SHARED = None
     else:  # pragma: no cover - spawn platforms
-        with ProcessPoolExecutor(max_workers=n_jobs) as ex:
+        with ProcessPoolExecutor(max_workers=n_jobs, initializer=_die_with_parent,
+                                 initargs=(os.getpid(),)) as ex:
             futs = [ex.submit(score_range, 0, b - a, _slice(data, a, b)) for a, b in ranges]
             results = [f.result() for f in futs]
     return [r for part in results for r in part]

@@ -2,7 +2,8 @@
 from __future__ import annotations
 
 import json
-import sys
+import os
+import warnings
 
 import click
 
@@ -23,27 +24,82 @@ import click
 @click.option("--n-jobs", type=int, default=None, help="RDKit worker processes (default: CPUs available).")
 def eval_command(files, dataset, protocol, reference, as_json, per_molecule, n_jobs):
     """Score molecule files (.npz molecule arrays, .xyz, .sdf).  Several files
-    (e.g. shards) are merged first, so uniqueness is over the merged set."""
-    from stomax.evaluate import evaluate_file, merge_reports
-    from stomax.evaluate.io import MoleculeFileError
+    (e.g. shards) are merged first, so uniqueness is over the merged set.
 
-    reports = []
-    for f in files:
-        try:
-            reports.append(evaluate_file(f, dataset=dataset, protocol=protocol, n_jobs=n_jobs))
-        except (MoleculeFileError, FileNotFoundError, ValueError) as e:
-            raise click.ClickException(str(e)) from None
+    Everything is checked before anything is scored: each file must be readable and well formed
+    (a malformed file is refused, naming the line or array), a file named twice is refused,
+    --reference must load and --molecules must be writable."""
+    from stomax._io import atomic_path, require_writable_folder
+    from stomax.errors import StomaxError
+    from stomax.evaluate import merge_reports
+    from stomax.evaluate.core import evaluate, load_reference
+    from stomax.evaluate.io import read_molecules
+
     try:
-        rep = merge_reports(reports, reference_smiles=reference) if (len(reports) > 1 or reference) else reports[0]
-    except (FileNotFoundError, ValueError) as e:
+        _refuse_duplicates(files)
+        if per_molecule:
+            require_writable_folder(per_molecule, "--molecules")
+        ref = load_reference(reference) if reference else None
+        parsed = [(f, read_molecules(f, dataset=dataset)) for f in files]
+        for w in _same_content_warnings(files):
+            click.echo(f"warning: {w}", err=True)
+        reports = []
+        for f, d in parsed:
+            fc = d.get("formal_charges")
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")  # the report carries them; printed once below
+                    r = evaluate(d["positions"], d["atom_types"], d.get("node_mask"), dataset=dataset,
+                                 protocol=protocol, n_jobs=n_jobs,
+                                 formal_charges=fc if protocol == "revisited" else None)
+            except ValueError as e:
+                raise click.ClickException(f"{f}: {e}") from None
+            r.warnings = [f"{f}: {w}" for w in r.warnings]
+            reports.append(r)
+        rep = merge_reports(reports, reference_smiles=ref) if (len(reports) > 1 or ref is not None) else reports[0]
+        if per_molecule:
+            with atomic_path(per_molecule) as tmp, open(tmp, "w") as fh:
+                for r in rep.molecules:
+                    fh.write(json.dumps(r.to_dict()) + "\n")
+    except (StomaxError, FileNotFoundError, ValueError) as e:
         raise click.ClickException(str(e)) from None
-    if per_molecule:
-        with open(per_molecule, "w") as fh:
-            for r in rep.molecules:
-                fh.write(json.dumps(r.to_dict()) + "\n")
+    for w in rep.warnings:
+        click.echo(f"warning: {w}", err=True)
     if as_json:
         click.echo(json.dumps(rep.metrics, indent=2))
     else:
         if len(files) > 1:
             click.echo(f"merged {len(files)} files")
         click.echo(rep.table())
+
+
+def _refuse_duplicates(files) -> None:
+    """The same file twice would count its molecules twice (uniqueness halves): refuse it."""
+    seen = {}
+    for f in files:
+        key = os.path.abspath(f)
+        try:
+            st = os.stat(f)
+            key = (st.st_dev, st.st_ino)  # also catches a link or another spelling of the path
+        except OSError:
+            pass  # reported as missing / unreadable when it is read
+        if key in seen:
+            raise click.ClickException(f"{f}: given twice (also as {seen[key]}); each file is scored once, "
+                                       "so name it once")
+        seen[key] = f
+
+
+def _same_content_warnings(files) -> list[str]:
+    """Different files with identical bytes (a copied shard) are scored, with a warning."""
+    import hashlib
+
+    by_hash = {}
+    for f in files:
+        h = hashlib.sha256()
+        with open(f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+        by_hash.setdefault(h.hexdigest(), []).append(f)
+    return [f"{', '.join(group)} have identical contents: their molecules are counted "
+            f"{len(group)} times (uniqueness over the merged set drops)"
+            for group in by_hash.values() if len(group) > 1]

@@ -25,6 +25,8 @@ AROMATIC_LENGTHS_PM = {("C", "C"): 139.5, ("C", "N"): 135.0, ("N", "N"): 134.0,
                        ("C", "O"): 136.5, ("C", "S"): 171.5, ("N", "O"): 139.0,
                        ("N", "S"): 165.0, ("B", "C"): 152.0, ("C", "P"): 175.0}
 AROMATIC_BAND_PM = 5.0
+#: coordinates beyond this (Angstrom) are no molecule's: scored as they are, with a warning
+FAR_COORDINATE = 1e3
 
 
 def _version() -> str:
@@ -61,6 +63,8 @@ class Report:
     molecules: list
     dataset: str = "qm9"
     protocol: str = "edm"
+    #: things the numbers do not show (e.g. coordinates far beyond molecular size), one line each
+    warnings: list = dataclasses.field(default_factory=list)
 
     def to_dict(self, molecules: bool = False) -> dict:
         d = dict(self.metrics)
@@ -149,6 +153,9 @@ def coerce_inputs(positions, atom_types, node_mask, decoder):
     P = np.asarray(P)
     if P.dtype == object:
         raise ValueError("positions must be a numeric array (pad variable-size molecules and pass node_mask)")
+    if P.dtype.kind not in "fiu":
+        raise ValueError(f"positions must be real numbers (float), got dtype {P.dtype}"
+                         + (" (complex: the imaginary part would be dropped)" if P.dtype.kind == "c" else ""))
     if P.ndim == 2:  # one molecule
         P = P[None]
         T = np.asarray(T)[None]
@@ -160,6 +167,9 @@ def coerce_inputs(positions, atom_types, node_mask, decoder):
         P = P.astype(np.float32 if P.dtype == np.float16 else np.float64)
     M, N = P.shape[:2]
     T = np.asarray(T)
+    if T.dtype.kind not in "fiub" or (T.dtype.kind == "b" and T.ndim != 3):
+        raise ValueError(f"atom_types must be integer indices into the atom decoder ({'/'.join(decoder)}) "
+                         f"or a one-hot (M, N, K), got a {T.dtype} array of shape {T.shape}")
     if T.ndim == 3:  # one-hot (M, N, K): EDM takes the argmax
         if T.shape[:2] != (M, N):
             raise ValueError(f"one_hot shape {T.shape} does not match positions {P.shape}")
@@ -182,6 +192,9 @@ def coerce_inputs(positions, atom_types, node_mask, decoder):
             mask = mask[..., 0]
         if mask.shape != (M, N):
             raise ValueError(f"node_mask shape {mask.shape} does not match positions {P.shape}")
+        if mask.dtype != bool:
+            if mask.dtype.kind not in "fiu" or not np.isin(mask, (0, 1)).all():
+                raise ValueError(f"node_mask must be bool (or 0/1), got a {mask.dtype} array with other values")
         mask = mask.astype(bool)
     return P, T, mask
 
@@ -198,7 +211,59 @@ def _compact(P, T, mask, extra=None):
 # --------------------------------------------------------------------------
 # reference SMILES for novelty
 
+class _ListOfStringsUnpickler:
+    """Unpickles plain data only (lists, tuples, sets, dicts, strings, numbers): any pickle
+    that names a class or function — the way a pickle runs code — is refused."""
+
+    @staticmethod
+    def load(fh):
+        import pickle
+
+        class Restricted(pickle.Unpickler):
+            def find_class(self, module, name):
+                if (module, name) in (("builtins", "set"), ("builtins", "frozenset"), ("__builtin__", "set")):
+                    return set if name == "set" else frozenset
+                raise pickle.UnpicklingError(f"it refers to {module}.{name}; only a plain list of "
+                                             "SMILES strings is read")
+
+        return Restricted(fh).load()
+
+
+def _reference_file(p: pathlib.Path) -> list:
+    from ..errors import InputFileError
+
+    what = f"--reference {p}"
+    try:
+        if p.suffix in (".pickle", ".pkl"):
+            with open(p, "rb") as f:
+                obj = _ListOfStringsUnpickler.load(f)
+        elif p.suffix == ".json":
+            obj = json.loads(p.read_text())
+        else:
+            obj = [ln.split()[0] for ln in p.read_text().splitlines() if ln.strip()]
+    except OSError as e:
+        raise InputFileError(f"{what}: cannot read it ({e.strerror or e})") from None
+    except UnicodeDecodeError:
+        raise InputFileError(f"{what}: not a text file of SMILES (one per line); use .pickle or "
+                             ".json for those formats") from None
+    except Exception as e:  # noqa: BLE001 - unpickling / JSON errors of every kind
+        kind = "pickle" if p.suffix in (".pickle", ".pkl") else "JSON"
+        raise InputFileError(f"{what}: not a {kind} list of SMILES strings ({type(e).__name__}: {e})") from None
+    if isinstance(obj, (set, frozenset, tuple)):
+        obj = list(obj)
+    if not isinstance(obj, list) or not all(isinstance(x, str) for x in obj):
+        bad = type(obj).__name__ if not isinstance(obj, list) else \
+            type(next(x for x in obj if not isinstance(x, str))).__name__
+        raise InputFileError(f"{what}: expected a list of SMILES strings, found {bad} entries")
+    if not obj:
+        raise InputFileError(f"{what}: holds no SMILES; novelty against nothing would be 100 %")
+    return obj
+
+
 def load_reference(reference) -> set | None:
+    """Novelty reference: None, a collection of SMILES, ``"qm9"`` (the training SMILES), or a
+    file: ``.txt`` (one SMILES per line, first field), ``.json`` list, or ``.pickle`` list such
+    as EDM's ``qm9_smiles.pickle`` (read with a restricted unpickler: plain data only)."""
     if reference is None:
         return None
     if isinstance(reference, (set, frozenset)):
@@ -212,14 +277,11 @@ def load_reference(reference) -> set | None:
         p = pathlib.Path(s)
         if not p.exists():
             raise FileNotFoundError(f"reference SMILES file not found: {s}")
-        if p.suffix in (".pickle", ".pkl"):
-            import pickle
+        if not p.is_file():
+            from ..errors import InputFileError
 
-            with open(p, "rb") as f:
-                return set(pickle.load(f))
-        if p.suffix == ".json":
-            return set(json.loads(p.read_text()))
-        return {ln.split()[0] for ln in p.read_text().splitlines() if ln.strip()}
+            raise InputFileError(f"--reference {s}: not a regular file; name a .txt, .json or .pickle file")
+        return set(_reference_file(p))
     return set(reference)
 
 
@@ -264,7 +326,7 @@ def merge_reports(reports: Iterable[Report], reference_smiles=None) -> Report:
         raise ValueError(f"cannot merge reports of different datasets/protocols: {ds} {pr}")
     mols = [m for r in reports for m in r.molecules]
     ref = load_reference(reference_smiles)
-    rep = Report({}, mols, ds.pop(), pr.pop())
+    rep = Report({}, mols, ds.pop(), pr.pop(), [w for r in reports for w in r.warnings])
     rep.metrics = compute_metrics(mols, dataset=rep.dataset, protocol=rep.protocol, reference=ref)
     return rep
 
@@ -353,6 +415,15 @@ def evaluate(positions, atom_types, node_mask=None, *, dataset: str = "qm9", pro
     with np.errstate(all="ignore"):
         finite_atom = np.isfinite(Pc).all(axis=2)
     nonfinite = (~finite_atom & slot).any(axis=1)
+    with np.errstate(all="ignore"):
+        extent = np.where(slot & finite_atom, np.abs(Pc).max(axis=2, initial=0.0), 0.0).max(axis=1, initial=0.0)
+    notes = []
+    far = extent > FAR_COORDINATE
+    if far.any():
+        notes.append(f"{int(far.sum())} of {M} molecules have coordinates beyond {FAR_COORDINATE:g} A "
+                     f"(largest |x| {float(extent.max()):.3g} A): scored as EDM's protocol does — atoms that far "
+                     "apart have no bonds, and validity counts the largest fragment, so such molecules can "
+                     "count as valid; check the sampler's output and its units")
     unknown = (~known & slot).any(axis=1)
 
     model = BondModel(decoder, Pc.dtype)
@@ -408,7 +479,14 @@ def evaluate(positions, atom_types, node_mask=None, *, dataset: str = "qm9", pro
         records.append(Rec(False, nst_l[m], n, False, None, reason, None, 0))
 
     metrics = compute_metrics(records, dataset=dataset, protocol=protocol, reference=ref)
-    return Report(metrics, records, dataset, protocol)
+    if notes:
+        import warnings
+
+        from ..errors import StomaxWarning
+
+        for note in notes:
+            warnings.warn(f"stomax.evaluate: {note}", StomaxWarning, stacklevel=2)
+    return Report(metrics, records, dataset, protocol, notes)
 
 
 def evaluate_edm(molecules: dict | None = None, *, one_hot=None, x=None, node_mask=None, charges=None,

@@ -10,18 +10,25 @@ from __future__ import annotations
 
 import os
 import pathlib
+import stat
 import zipfile
+import zlib
 
 import numpy as np
 
+from ..errors import InputFileError
 from . import tables
 from .core import evaluate, _norm_dataset, _to_numpy, coerce_inputs
 
 _Z_TO_SYMBOL = {z: s for s, z in tables.ATOMIC_NUMBER.items() if s.isalpha()}
 
 
-class MoleculeFileError(ValueError):
-    """A molecule file that cannot be read at all."""
+class MoleculeFileError(InputFileError):
+    """A molecule file that cannot be read as it is (malformed, empty, not a regular file...)."""
+
+
+#: what a broken member of a (compressed) .npz raises while it is read
+_NPZ_READ_ERRORS = (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError, KeyError)
 
 
 def _symbol_index(sym: str, decoder) -> int:
@@ -52,12 +59,21 @@ def _pad(mols, dtype=np.float64):
     return P, T, Q, mask
 
 
+def _xyz_atom(ln: str):
+    f = ln.split()
+    if len(f) < 4:
+        raise ValueError("fewer than 4 fields")
+    return f[0], [float(v.replace("*^", "e")) for v in f[1:4]]
+
+
 def _read_xyz(path, decoder):
-    text = pathlib.Path(path).read_text(errors="replace")
-    lines = text.splitlines()
-    mols, errors = [], {}
-    k = 0
-    L = len(lines)
+    """Concatenated XYZ blocks, read strictly: the format is positional, so one wrong atom
+    count would shift every later molecule; any structural fault refuses the file, naming the
+    line (coordinates that parse, including nan/inf, are scored as they are)."""
+    lines = pathlib.Path(path).read_text(errors="replace").splitlines()
+    mols = []
+    k, L = 0, len(lines)
+    prev = None  # (line number, count) of the previous block's header
     while k < L:
         if not lines[k].strip():
             k += 1
@@ -68,96 +84,104 @@ def _read_xyz(path, decoder):
             if n < 0 or len(head) != 1:
                 raise ValueError
         except ValueError:
-            if not mols and not errors:
-                raise MoleculeFileError(f"{path}: line {k + 1}: expected an atom count, got {lines[k][:40]!r} (not an XYZ file?)")
-            errors[len(mols)] = f"parse error: line {k + 1}: expected an atom count, got {lines[k][:40]!r}; rest of file skipped"
-            mols.append(([], np.zeros((0, 3)), []))
-            break
-        block = lines[k + 2:k + 2 + n]
+            if prev is None:
+                raise MoleculeFileError(f"{path}: line {k + 1}: expected an atom count, got "
+                                        f"{lines[k][:40]!r} (not an XYZ file?)") from None
+            raise MoleculeFileError(
+                f"{path}: line {k + 1}: expected the atom count of molecule {len(mols) + 1}, got "
+                f"{lines[k][:40]!r}: molecule {len(mols)} (line {prev[0]}) has more atom lines than "
+                f"its count {prev[1]}; fix the count") from None
         idx = len(mols)
-        if len(block) < n or k + 1 >= L:
-            errors[idx] = f"parse error: truncated XYZ block at line {k + 1} ({len(block)} of {n} atom lines)"
-            mols.append(([], np.zeros((0, 3)), []))
-            break
-        t, p, bad = [], [], None
+        block = lines[k + 2:k + 2 + n]
+        if k + 1 >= L or len(block) < n:
+            raise MoleculeFileError(
+                f"{path}: line {k + 1}: molecule {idx + 1} announces {n} atoms but the file ends "
+                f"after {len(block)} atom line(s) (truncated file?); remove the incomplete last block")
+        t, p = [], []
         for off, ln in enumerate(block):
-            f = ln.split()
             try:
-                if len(f) < 4:
-                    raise ValueError("fewer than 4 fields")
-                xyz = [float(v.replace("*^", "e")) for v in f[1:4]]
+                sym, xyz = _xyz_atom(ln)
             except ValueError as e:
-                bad = f"parse error: line {k + 3 + off}: {e}: {ln[:60]!r}"
-                break
-            t.append(_symbol_index(f[0], decoder))
+                hint = (f": molecule {idx + 1} has fewer atom lines than its count {n} (line {k + 1}); "
+                        "fix the count") if ln.strip().isdigit() or not ln.strip() else ""
+                raise MoleculeFileError(f"{path}: line {k + 3 + off}: expected atom {off + 1} of {n} "
+                                        f"as 'SYMBOL X Y Z', got {ln[:60]!r} ({e}){hint}") from None
+            t.append(_symbol_index(sym, decoder))
             p.append(xyz)
-        if bad:
-            errors[idx] = bad
-            mols.append(([], np.zeros((0, 3)), []))
-        else:
-            mols.append((t, np.asarray(p, dtype=np.float64).reshape(-1, 3), [0] * len(t)))
+        mols.append((t, np.asarray(p, dtype=np.float64).reshape(-1, 3), [0] * len(t)))
+        prev = (k + 1, n)
         k += 2 + n
-    return mols, errors
+    return mols, {}
 
 
 def _read_sdf(path, decoder):
+    """SDF / MOL records, read strictly: an unreadable record refuses the file, naming it."""
     from rdkit import Chem, RDLogger
 
     RDLogger.DisableLog("rdApp.*")
-    mols, errors = [], {}
-    raw = pathlib.Path(path).read_bytes()
-    if not raw.strip():
-        return mols, errors
-    blocks = raw.decode(errors="replace").split("$$$$")
+    mols = []
+    text = pathlib.Path(path).read_bytes().decode(errors="replace")
+    if "\x00" in text:
+        raise MoleculeFileError(f"{path}: binary data (NUL bytes): not an SDF file")
+    blocks = text.split("$$$$")
     if not blocks[-1].strip():
         blocks = blocks[:-1]
+    line = 1
     for idx, blk in enumerate(blocks):
+        start = line
+        line += blk.count("\n")
         if idx > 0:  # drop the line break that ended the previous "$$$$" line
             blk = blk[2:] if blk.startswith("\r\n") else blk[1:] if blk.startswith("\n") else blk
-        m = None
+            start += 1
         try:
             m = Chem.MolFromMolBlock(blk, sanitize=False, removeHs=False, strictParsing=True)
-        except Exception:
+        except Exception:  # noqa: BLE001 - RDKit raises assorted errors on garbage
             m = None
-        if m is None or m.GetNumConformers() == 0 and m.GetNumAtoms() > 0:
-            errors[idx] = "parse error: unreadable SDF record" + (" (truncated file?)" if idx == len(blocks) - 1 else "")
-            mols.append(([], np.zeros((0, 3)), []))
-            continue
+        if m is None or (m.GetNumConformers() == 0 and m.GetNumAtoms() > 0):
+            last = idx == len(blocks) - 1
+            what = ("not an SDF file?" if idx == 0 and last else
+                    "truncated file? remove the incomplete last record" if last else "fix or remove it")
+            raise MoleculeFileError(f"{path}: record {idx + 1} (line {start}): not a readable "
+                                    f"molfile record ({what})")
         n = m.GetNumAtoms()
         pos = m.GetConformer().GetPositions() if n else np.zeros((0, 3))
         t = [_symbol_index(a.GetSymbol(), decoder) for a in m.GetAtoms()]
         q = [a.GetFormalCharge() for a in m.GetAtoms()]
         mols.append((t, np.asarray(pos, dtype=np.float64).reshape(-1, 3), q))
-    return mols, errors
+    return mols, {}
 
 
 def _read_npz(path):
     try:
         f = np.load(path, allow_pickle=False)
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+    except _NPZ_READ_ERRORS as e:
         raise MoleculeFileError(f"{path}: not a readable .npz file ({type(e).__name__}: {e})") from None
+    if not isinstance(f, np.lib.npyio.NpzFile):
+        raise MoleculeFileError(f"{path}: a single .npy array, not an .npz of molecule arrays")
     with f:
         keys = set(f.files)
-        try:
-            pos_key = "positions" if "positions" in keys else ("x" if "x" in keys else None)
-            if pos_key is None:
-                raise MoleculeFileError(f"{path}: no 'positions' array (found: {sorted(keys)})")
-            out = {"positions": f[pos_key]}
-            if "atom_types" in keys:
-                out["atom_types"] = f["atom_types"]
-            elif "one_hot" in keys:
-                out["atom_types"] = f["one_hot"]
-            else:
-                raise MoleculeFileError(f"{path}: needs 'atom_types' (M,N) or 'one_hot' (M,N,K) (found: {sorted(keys)})")
-            if "node_mask" in keys:
-                out["node_mask"] = f["node_mask"]
-            for k in ("charges", "formal_charges"):
-                if k in keys:
-                    out[k] = f[k]
-        except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
-            if isinstance(e, MoleculeFileError):
-                raise
-            raise MoleculeFileError(f"{path}: corrupt .npz member ({type(e).__name__}: {e})") from None
+        pos_key = "positions" if "positions" in keys else ("x" if "x" in keys else None)
+        if pos_key is None:
+            raise MoleculeFileError(f"{path}: no 'positions' array (found: {sorted(keys) or 'nothing'})")
+        type_key = "atom_types" if "atom_types" in keys else ("one_hot" if "one_hot" in keys else None)
+        if type_key is None:
+            raise MoleculeFileError(f"{path}: needs 'atom_types' (M,N) or 'one_hot' (M,N,K) (found: {sorted(keys)})")
+        if "node_mask" not in keys:
+            raise MoleculeFileError(
+                f"{path}: no 'node_mask' array: without it every padding slot would count as an atom; "
+                "add node_mask (M, N) bool, True for real atoms (np.ones((M, N), bool) if no "
+                "molecule is padded)")
+        out = {}
+        for dst, src in (("positions", pos_key), ("atom_types", type_key), ("node_mask", "node_mask"),
+                         ("charges", "charges"), ("formal_charges", "formal_charges")):
+            if src not in keys:
+                continue
+            try:
+                out[dst] = f[src]
+            except _NPZ_READ_ERRORS as e:
+                kind = "zlib.error" if isinstance(e, zlib.error) else type(e).__name__
+                raise MoleculeFileError(f"{path}: array {src!r} is corrupt ({kind}: {e}); "
+                                        "rewrite the file") from None
     return out
 
 
@@ -172,20 +196,42 @@ def file_format(path) -> str:
 def read_molecules(path, dataset: str = "qm9") -> dict:
     """Read a molecule file into padded arrays (see the module docstring)."""
     path = os.fspath(path)
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"molecule file not found: {path}")
+    check_input_file(path)
     fmt = file_format(path)
     decoder = tables.DECODERS[_norm_dataset(dataset)]
     if fmt == "npz":
-        d = _read_npz(path)
-        d["errors"] = {}
-        return d
-    mols, errors = (_read_xyz if fmt == "xyz" else _read_sdf)(path, decoder)
-    P, T, Q, mask = _pad(mols)
-    out = {"positions": P, "atom_types": T, "node_mask": mask, "errors": errors}
-    if fmt == "sdf":
-        out["formal_charges"] = Q
+        out = _read_npz(path)
+        out["errors"] = {}
+        M = np.shape(out["positions"])[0] if np.ndim(out["positions"]) else 0
+    else:
+        try:
+            mols, errors = (_read_xyz if fmt == "xyz" else _read_sdf)(path, decoder)
+        except OSError as e:
+            raise MoleculeFileError(f"{path}: cannot read it ({e.strerror or e})") from None
+        P, T, Q, mask = _pad(mols)
+        out = {"positions": P, "atom_types": T, "node_mask": mask, "errors": errors}
+        if fmt == "sdf":
+            out["formal_charges"] = Q
+        M = len(mols)
+    if M == 0:
+        raise MoleculeFileError(f"{path}: holds no molecules (empty file?); nothing to score")
     return out
+
+
+def check_input_file(path) -> None:
+    """A molecule file must exist and be a regular file (a FIFO or device would block)."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"molecule file not found: {path}") from None
+    except OSError as e:
+        raise MoleculeFileError(f"{path}: cannot open it ({e.strerror or e})") from None
+    if not stat.S_ISREG(st.st_mode):
+        kind = ("a folder" if stat.S_ISDIR(st.st_mode) else "a FIFO (named pipe)" if stat.S_ISFIFO(st.st_mode)
+                else "a device or socket")
+        raise MoleculeFileError(f"{path}: is {kind}, not a molecule file; name a regular .npz/.xyz/.sdf file")
+    if not os.access(path, os.R_OK):
+        raise MoleculeFileError(f"{path}: not readable (permission denied); fix its permissions")
 
 
 def write_npz(path, positions, atom_types, node_mask, charges=None) -> None:
