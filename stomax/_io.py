@@ -59,6 +59,15 @@ def temp_name(path: Path, suffix: str = "") -> Path:
     return path.parent / f".{path.name}{TMP_TAG}{os.getpid()}-{secrets.token_hex(4)}{suffix}"
 
 
+def error_line(exc: BaseException) -> str:
+    """The one line a command prints for a stomax error or an environment fault (``OSError``)."""
+    from .errors import StomaxError
+
+    if isinstance(exc, OSError) and not isinstance(exc, StomaxError) and exc.errno is not None:
+        return os_error_message(exc, "access")
+    return str(exc)
+
+
 def _fsync_dir(folder: Path) -> None:
     with contextlib.suppress(OSError):
         dfd = os.open(folder, os.O_RDONLY)

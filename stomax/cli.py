@@ -41,8 +41,12 @@ class LazyGroup(click.Group):
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
-        except StomaxError as exc:
-            raise click.ClickException(str(exc)) from exc
+        except BrokenPipeError:  # `stomax ... | head`: not an error of ours
+            raise
+        except (StomaxError, OSError) as exc:  # an environment fault: one line, no traceback
+            from ._io import error_line
+
+            raise click.ClickException(error_line(exc)) from exc
 
 
 @click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
@@ -114,7 +118,7 @@ def unpatch_command(path, force):
 
 
 @cli.command("status")
-@click.option("--path", "path", type=click.Path(file_okay=False), default=".", show_default=True)
+@click.option("--path", "path", type=click.Path(file_okay=False, exists=True), default=".", show_default=True)
 @click.option("--json", "as_json", is_flag=True)
 def status_command(path, as_json):
     """Say whether a checkout is patched, and with what."""

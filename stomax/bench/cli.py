@@ -31,7 +31,9 @@ def _device(value: str) -> str:
 
 
 def _fail(exc: Exception):
-    raise click.ClickException(str(exc)) from exc
+    from .._io import error_line
+
+    raise click.ClickException(error_line(exc)) from exc
 
 
 @click.group("bench", invoke_without_command=True, epilog=_EPILOG,
@@ -109,7 +111,9 @@ def bench_command(ctx, models, checkouts, samplers, params, steps, n_samples, se
                   device=_device(device), threads=threads, plugins=plugins, ray_address=ray_address,
                   ray_num_cpus=ray_num_cpus, novelty=novelty, data_row=data_row, progress=progress,
                   echo=click.echo)
-    except StomaxError as exc:
+    except BrokenPipeError:
+        raise
+    except (StomaxError, OSError) as exc:
         _fail(exc)
 
 
@@ -127,7 +131,9 @@ def report_command(out, protocol, novelty, data_row, plugins, progress):
     try:
         render_report(out, protocol=protocol, novelty=novelty, data_row=data_row, plugins=plugins,
                       progress=progress, echo=click.echo)
-    except StomaxError as exc:
+    except BrokenPipeError:
+        raise
+    except (StomaxError, OSError) as exc:
         _fail(exc)
 
 

@@ -13,7 +13,7 @@ from typing import Sequence
 import numpy as np
 
 from .grid import config_hash
-from .store import BenchStoreError, ShardRef, Store, sha256_file, write_json_atomic
+from .store import BenchStoreError, ShardRef, Store, damaged_message, sha256_file, write_json_atomic
 
 METRIC_KEYS = ("atom_stability", "mol_stability", "validity", "uniqueness", "valid_and_unique",
                "novelty", "n_molecules", "n_atoms", "dataset", "protocol", "stomax_version")
@@ -72,9 +72,7 @@ def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, proto
     for r, m in zip(done, manifests):  # also guards the cached scores below
         npz, _ = store.paths(r)
         if sha256_file(npz) != m.get("samples_sha256"):
-            raise BenchStoreError(f"{npz} does not match the sha256 its manifest records: the file "
-                                  "was changed after it was written; delete it and its .json to "
-                                  "resample it")
+            raise BenchStoreError(damaged_message(npz))
     cache_key = config_hash({"shas": [m["samples_sha256"] for m in manifests], "dataset": dataset,
                              "protocol": protocol, "reference": reference_id,
                              "version": _version()})

@@ -75,6 +75,39 @@ def _ray_worker(task: dict, plugins: list, device: str) -> tuple[dict, dict]:
     return sample_shard(adapter, model, task)
 
 
+RAY_ADDRESS_HINT = ("start the cluster (ray start --head) or fix --ray-address / $RAY_ADDRESS; "
+                    "'auto' joins the cluster started on this machine")
+#: seconds to wait for a --ray-address to answer before giving up ($STOMAX_RAY_CONNECT_TIMEOUT)
+RAY_CONNECT_TIMEOUT = 10.0
+
+
+def check_ray_address(address: str, timeout: float | None = None) -> None:
+    """Refuse, within ``timeout`` seconds, a ``HOST:PORT`` (or ``ray://HOST:PORT``) where nothing
+    listens, instead of letting Ray retry for a long time.  ``auto`` / ``local`` pass: Ray
+    resolves them (and fails fast when there is no local cluster)."""
+    import socket
+
+    text = str(address).strip()
+    if text in ("auto", "local") or not text or ("://" in text and not text.startswith("ray://")):
+        return
+    hostport = text.split("://", 1)[-1].rstrip("/")
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit():
+        raise BenchConfigError(f"--ray-address {address}: expected HOST:PORT (e.g. 10.0.0.5:6379), "
+                               "ray://HOST:PORT or auto")
+    if timeout is None:
+        timeout = float(os.environ.get("STOMAX_RAY_CONNECT_TIMEOUT") or RAY_CONNECT_TIMEOUT)
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            pass
+    except socket.timeout:
+        raise BenchConfigError(f"--ray-address {address}: no answer within {timeout:g} s; "
+                               f"{RAY_ADDRESS_HINT}") from None
+    except OSError as exc:
+        raise BenchConfigError(f"--ray-address {address}: cannot connect ({exc.strerror or exc}); "
+                               f"{RAY_ADDRESS_HINT}") from None
+
+
 def import_ray():
     try:
         import ray  # noqa: F401
@@ -98,7 +131,15 @@ def run_ray(tasks: Sequence[dict], *, plugins: Sequence[str] = (), address: str 
         kw = {"include_dashboard": False, "log_to_driver": True}
         if address is None and num_cpus is not None:
             kw["num_cpus"] = int(num_cpus)
-        ray.init(address=address, **kw)
+        if address is not None:
+            check_ray_address(address)
+        try:
+            ray.init(address=address, **kw)
+        except (ConnectionError, RuntimeError, ValueError, TimeoutError) as exc:
+            raise BenchConfigError(f"--ray-address {address}: could not join the Ray cluster "
+                                   f"({type(exc).__name__}: {exc}); {RAY_ADDRESS_HINT}"
+                                   if address else f"could not start a local Ray ({type(exc).__name__}: "
+                                   f"{exc}); run with --executor local") from exc
         started_here = True
     try:
         gpus = float(ray.cluster_resources().get("GPU", 0))

@@ -16,6 +16,22 @@ def _module_name_for(path: Path) -> str:
     return f"stomax_bench_plugin_{path.stem}_{digest}"
 
 
+def _failed(spec: str, exc: BaseException) -> str:
+    """One line: the plugin, where in it the error was raised, the error, the fix."""
+    import traceback
+
+    where = ""
+    if isinstance(exc, SyntaxError) and exc.filename:
+        where = f" at {exc.filename}:{exc.lineno}"
+    else:
+        frames = traceback.extract_tb(exc.__traceback__)
+        own = [f for f in frames if "importlib" not in f.filename]
+        if own:
+            where = f" at {own[-1].filename}:{own[-1].lineno}"
+    return (f"--plugin {spec}: importing it raised {type(exc).__name__}: {exc}{where}; fix the "
+            "plugin or leave out --plugin")
+
+
 def import_plugin(spec: str):
     """Import ``spec`` (``pkg.module`` or ``path/to/file.py``) and register it with the stomax
     plugin manager (once).  Returns the module."""
@@ -36,14 +52,22 @@ def import_plugin(spec: str):
             sys.modules[name] = module
             try:
                 mspec.loader.exec_module(module)
+            except Exception as exc:
+                sys.modules.pop(name, None)
+                raise BenchConfigError(_failed(spec, exc)) from exc
             except BaseException:
                 sys.modules.pop(name, None)
                 raise
     else:
         try:
             module = importlib.import_module(spec)
-        except ImportError as exc:
-            raise BenchConfigError(f"--plugin {spec}: {exc}") from exc
+        except ModuleNotFoundError as exc:
+            if exc.name and spec.split(".")[0] == exc.name.split(".")[0]:
+                raise BenchConfigError(f"--plugin {spec}: no module named {exc.name!r}; give an "
+                                       "importable module name or a path to a .py file") from exc
+            raise BenchConfigError(_failed(spec, exc)) from exc
+        except Exception as exc:
+            raise BenchConfigError(_failed(spec, exc)) from exc
     pm = get_plugin_manager()
     if not pm.is_registered(module):
         pm.register(module, name=f"bench-plugin:{spec}")

@@ -8,7 +8,7 @@ from typing import Callable, Sequence
 from ..errors import StomaxError
 from .evaluation import data_row as evaluation_data_row
 from .evaluation import evaluate_cell
-from .executors import EXECUTORS, import_ray, run_local, run_ray
+from .executors import EXECUTORS, check_ray_address, import_ray, run_local, run_ray
 from .grid import BenchConfigError, expand, parse_param, parse_samplers, parse_seeds, parse_steps
 from .plan import DEFAULT_SHARD_SIZE, BenchPlan, parse_model, plan_from_record, unique_labels
 from .plots import draw_interpolation
@@ -67,6 +67,10 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
         raise BenchConfigError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     if executor == "ray":
         import_ray()  # fail early, with the install hint
+        import os
+
+        if ray_address or os.environ.get("RAY_ADDRESS"):
+            check_ray_address(ray_address or os.environ["RAY_ADDRESS"])  # before any model loads
     if batch_size < 1:
         raise BenchConfigError(f"--batch-size must be >= 1, got {batch_size}")
     load_plugins(plugins)
@@ -115,12 +119,19 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
     store = Store(out_dir)
     with store.lock():
         store.claim(plan.record(), run_hash)
-        store.clean_temporaries()
+        n_tmp = store.clean_temporaries()
+        if n_tmp:
+            echo(f"removed {n_tmp} temporary file(s) an interrupted run left in {store.root}")
 
         row_labels, todo, reused = {}, [[] for _ in specs], 0
         for i, c, key in plan.rows():
             row_labels[key] = (f"{plan.labels[i]} " if len(specs) > 1 else "") + c.label()
             for ref in plan.shards_of_key(key):
+                why = store.damage(ref, run_hash)
+                if why is not None:
+                    moved = store.set_aside(ref)
+                    echo(f"damaged shard {store.paths(ref)[0]}: {why}; set aside as "
+                         f"{', '.join(p.name for p in moved)} and sampled again")
                 if store.is_done(ref, run_hash):
                     reused += 1
                     continue

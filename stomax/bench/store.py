@@ -8,9 +8,11 @@ Layout::
     OUT/shards/<row key>/s<seed>_<first>_<count>.json    manifest, written last
     OUT/results.{json,md,csv}, OUT/*.png     reports (re-rendered by ``stomax bench report``)
 
-Every file is written to a temporary name in the same directory, flushed, fsynced and moved
-into place with :func:`os.replace`; the manifest is written after its samples and records their
-sha256, so a shard counts as done exactly when its manifest exists and matches.
+Every file is written to a temporary name in the same directory (``.<name>.stomax-tmp-<pid>-*``,
+removed by the next run), flushed, fsynced and moved into place with :func:`os.replace`
+(:mod:`stomax._io`); the manifest is written after its samples and records their sha256, so a
+shard counts as done exactly when its manifest exists and its samples match it.  A rerun sets a
+damaged shard aside (``<name>.damaged-<UTC time>``) and samples it again.
 """
 from __future__ import annotations
 
@@ -19,14 +21,17 @@ import datetime as _dt
 import hashlib
 import json
 import os
-import tempfile
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
 
-from ..errors import StomaxError
+from .._io import (atomic_path, clean_temporaries, os_error_message, set_aside, utc_stamp,  # noqa: F401
+                   write_json_atomic, write_text_atomic)
+from ..errors import OutputError, StomaxError
 from .grid import canonical, canonical_json
 
 RUN_FILE = "bench.json"
@@ -39,6 +44,10 @@ class BenchStoreError(StomaxError, RuntimeError):
     """The output directory holds another configuration, or a shard on disk is corrupt."""
 
 
+RESAMPLE_HINT = ("rerun the same `stomax bench` command: it sets a damaged shard aside and samples "
+                 "it again")
+
+
 def utcnow() -> str:
     return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
@@ -49,41 +58,6 @@ def sha256_file(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
-
-
-@contextlib.contextmanager
-def atomic_path(path: Path, suffix: str = "") -> Iterator[Path]:
-    """Yield a temporary path next to ``path`` (ending in ``suffix``); on success it is fsynced
-    and moved onto ``path`` with :func:`os.replace`, on failure removed."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp" + suffix, dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
-    try:
-        yield tmp_path
-        with open(tmp_path, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp_path, path)
-        with contextlib.suppress(OSError):  # make the rename itself durable
-            dfd = os.open(path.parent, os.O_RDONLY)
-            try:
-                os.fsync(dfd)
-            finally:
-                os.close(dfd)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            tmp_path.unlink()
-
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n")
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_text(text)
 
 
 def write_molecules_npz(path: Path, arrays: dict) -> None:
@@ -108,8 +82,11 @@ def write_molecules_npz(path: Path, arrays: dict) -> None:
 
 
 def read_molecules_npz(path: Path) -> dict:
-    with np.load(path, allow_pickle=False) as z:
-        out = {k: z[k] for k in ARRAY_KEYS if k in z.files}
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            out = {k: z[k] for k in ARRAY_KEYS if k in z.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as exc:
+        raise BenchStoreError(f"{path}: unreadable ({type(exc).__name__}: {exc}); {RESAMPLE_HINT}") from exc
     missing = [k for k in ARRAY_KEYS[:3] if k not in out]
     if missing:
         raise BenchStoreError(f"{path}: no {', '.join(missing)} array")
@@ -174,7 +151,6 @@ class Store:
                       "resume; results of two configurations are never mixed.")
             return old
         record = {"format": FORMAT, "run_hash": run_hash, "created": utcnow(), **run}
-        self.root.mkdir(parents=True, exist_ok=True)
         write_json_atomic(self.run_file, record)
         return record
 
@@ -189,9 +165,14 @@ class Store:
         except ImportError:  # pragma: no cover - not POSIX: no lock
             yield
             return
-        self.root.mkdir(parents=True, exist_ok=True)
         path = self.root / ".lock"
-        with open(path, "a+") as f:
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            f = open(path, "a+")
+        except OSError as exc:
+            raise OutputError(f"--out {self.root}: " + os_error_message(exc, "write", exc.filename or path)
+                              + " (or choose another --out)") from exc
+        with f:
             try:
                 fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError:
@@ -217,16 +198,44 @@ class Store:
         return d / (ref.stem + ".npz"), d / (ref.stem + ".json")
 
     def clean_temporaries(self) -> int:
-        """Remove temporary files a killed run left behind; returns how many."""
-        n = 0
+        """Remove temporary files a killed run left behind (this process holds the lock, so
+        every one is stale); returns how many."""
+        removed = clean_temporaries(self.root, recursive=True, all_pids=True)
         base = self.root / SHARD_DIR
-        if not base.exists():
-            return 0
-        for p in base.rglob(".*.tmp*"):
-            with contextlib.suppress(FileNotFoundError):
-                p.unlink()
-                n += 1
-        return n
+        if base.exists():  # names of stomax <= 0.x: .<name>.<random>.tmp[.npz]
+            for p in base.rglob(".*.tmp*"):
+                with contextlib.suppress(OSError):
+                    p.unlink()
+                    removed.append(p)
+        return len(removed)
+
+    def damage(self, ref: ShardRef, run_hash: str | None = None) -> str | None:
+        """Why the shard on disk for ``ref`` of this run is damaged, or None (done, or simply not
+        there: a killed run leaves no manifest).  Damaged: an unreadable manifest, a manifest
+        without its samples, or samples whose sha256 is not the one the manifest records."""
+        npz, man = self.paths(ref)
+        if not man.exists():
+            return None
+        try:
+            m = json.loads(man.read_text())
+        except (OSError, ValueError) as exc:
+            return f"its manifest {man.name} is unreadable ({type(exc).__name__})"
+        if not isinstance(m, dict) or m.get("shard") != ref.as_dict() or \
+                (run_hash is not None and m.get("run_hash") != run_hash):
+            return None  # another run's / layout's file: resampled over, never counted
+        if not npz.exists():
+            return f"its samples {npz.name} are missing"
+        try:
+            if sha256_file(npz) != m.get("samples_sha256"):
+                return f"{npz.name} does not match the sha256 its manifest records"
+        except OSError as exc:
+            return f"{npz.name} is unreadable ({exc.strerror or exc})"
+        return None
+
+    def set_aside(self, ref: ShardRef) -> list[Path]:
+        """Rename a damaged shard's files to ``<name>.damaged-<UTC time>``; returns the new paths."""
+        stamp = utc_stamp()
+        return [p for p in (set_aside(x, stamp) for x in self.paths(ref)) if p is not None]
 
     def manifest(self, ref: ShardRef) -> dict | None:
         """The manifest of a finished shard, or None if the shard is not (completely) there."""
@@ -262,14 +271,17 @@ class Store:
         if m is None:
             raise BenchStoreError(f"shard {npz} is missing or incomplete")
         if verify and sha256_file(npz) != m.get("samples_sha256"):
-            raise BenchStoreError(f"{npz} does not match the sha256 its manifest records: the file "
-                                  "was changed after it was written; delete it and its .json to "
-                                  "resample it")
+            raise BenchStoreError(damaged_message(npz))
         arrays = read_molecules_npz(npz)
         if len(arrays["positions"]) != ref.count:
             raise BenchStoreError(f"{npz} holds {len(arrays['positions'])} molecules, "
                                   f"its name says {ref.count}")
         return arrays, m
+
+
+def damaged_message(npz: Path) -> str:
+    return (f"{npz} does not match the sha256 its manifest records: the file was changed or "
+            f"damaged after it was written; {RESAMPLE_HINT}")
 
 
 def describe_differences(old: Any, new: Any, prefix: str = "") -> list[str]:

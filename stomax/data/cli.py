@@ -22,16 +22,25 @@ def data_group():
 @click.option("--force", is_flag=True, help="Rewrite files even if up to date.")
 def qm9_command(out_dir, edm_layout, splits, no_smiles, force):
     """QM9 (130,831 molecules) with EDM's 100,000 / 17,748 / 13,083 split."""
+    from stomax._io import error_line
     from stomax.data import qm9
+    from stomax.errors import StomaxError
 
-    splits = splits or qm9.SPLITS
+    try:
+        _write_qm9(qm9, out_dir, edm_layout, splits or qm9.SPLITS, no_smiles, force)
+    except (StomaxError, OSError) as exc:  # read-only or full --out, qm9pack missing: one line
+        raise click.ClickException(error_line(exc)) from exc
+
+
+def _write_qm9(qm9, out_dir, edm_layout, splits, no_smiles, force):
     t0 = time.time()
     res = qm9.write_arrays(out_dir, splits, force=force)
     if edm_layout:
         res.update({f"edm:{k}": v for k, v in
                     qm9.write_edm_layout(out_dir, splits, smiles=not no_smiles, force=force).items()})
     for key, (path, what) in res.items():
-        click.echo(f"{what:8s} {path}")
+        click.echo(f"{what:8s} {path}" + ("  (its content no longer matched what was written: "
+                                           "damaged or edited; written again)" if what == "repaired" else ""))
     if edm_layout:
         click.echo("EDM / UniGEM: use --out CHECKOUT/qm9/temp (they read qm9/temp/qm9/*.npz and "
                    "qm9/temp/qm9_smiles.pickle from the checkout root).  GeoBFN: set dataset.datadir to "

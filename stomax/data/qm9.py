@@ -19,8 +19,11 @@ import json
 import os
 import pathlib
 import tempfile
+import time
 
 import numpy as np
+
+from .._io import atomic_path, clean_temporaries, write_bytes_atomic, write_text_atomic
 
 __all__ = [
     "SPLITS", "SPLIT_SIZES", "ATOM_DECODER", "CHARGE_TO_TYPE", "MAX_ATOMS",
@@ -85,7 +88,26 @@ def cache_dir() -> pathlib.Path:
     except OSError:
         d = pathlib.Path(tempfile.gettempdir()) / "stomax-cache"
         d.mkdir(parents=True, exist_ok=True)
+    _clean_cache(d)
     return d
+
+
+_CLEANED: set = set()
+
+
+def _clean_cache(d: pathlib.Path) -> None:
+    """Once per process: remove temporary files killed writers left in the cache (ours, of dead
+    processes; and the ``tmp*.tmp[.npz]`` names of older stomax versions, after an hour)."""
+    if d in _CLEANED:
+        return
+    _CLEANED.add(d)
+    clean_temporaries(d)
+    for p in list(d.glob("tmp*.tmp.npz")) + list(d.glob("tmp*.tmp")):
+        try:
+            if time.time() - p.stat().st_mtime > 3600:
+                p.unlink()
+        except OSError:
+            pass
 
 
 def _source_key() -> str:
@@ -96,15 +118,40 @@ def _source_key() -> str:
     return h.hexdigest()[:12]
 
 
-def _atomic_save(path: pathlib.Path, **arrays) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")
-    os.close(fd)
-    try:
+def _atomic_save(path: pathlib.Path, **arrays) -> str:
+    """Write an .npz atomically; returns its sha256 (recorded so that a rerun checks content)."""
+    with atomic_path(path, suffix=".npz") as tmp:
         np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    return _sha256(path)
+
+
+def _sha256(path: pathlib.Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _read_stamp(path: pathlib.Path) -> dict:
+    try:
+        d = json.loads(path.read_text())
+        return d if isinstance(d, dict) else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def _check_kept(path: pathlib.Path, recorded: str | None) -> str | None:
+    """None when ``path`` holds exactly what was written (its sha256 is the recorded one), else
+    why it must be written again."""
+    if not path.exists():
+        return "missing"
+    if not recorded:
+        return "no content record"
+    try:
+        return None if _sha256(path) == recorded else "damaged"
+    except OSError:
+        return "damaged"
 
 
 def _parse_float(s: str) -> float:
@@ -236,11 +283,7 @@ def _train_smiles_path() -> pathlib.Path:
 
 def _save_train_smiles(report) -> list[str]:
     smiles = [m.full_smiles for m in report.molecules if m.full_smiles is not None]
-    path = _train_smiles_path()
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(smiles, f)
-    os.replace(tmp, path)
+    write_text_atomic(_train_smiles_path(), json.dumps(smiles))
     return smiles
 
 
@@ -335,34 +378,39 @@ def write_edm_layout(out_dir, splits=SPLITS, smiles: bool = True, force: bool = 
 
     out = pathlib.Path(out_dir)
     (out / "qm9").mkdir(parents=True, exist_ok=True)
+    clean_temporaries(out / "qm9")
+    clean_temporaries(out)
     stamp_path = out / "qm9" / ".stomax-source.json"
     stamp = {"source": _source_key(), "smiles": _smiles_pipeline_key()}
-    old = {}
-    if stamp_path.exists():
-        try:
-            old = json.loads(stamp_path.read_text())
-        except Exception:
-            old = {}
+    old = _read_stamp(stamp_path)
+    same_source = old.get("source") == stamp["source"]
+    files = dict(old.get("files") or {}) if same_source else {}
     written = {}
+
+    def record():  # after every file: a kill keeps what was finished
+        write_text_atomic(stamp_path, json.dumps({**stamp, "files": files}, sort_keys=True))
+
     for split in splits:
         split = _check_split(split)
         path = out / "qm9" / EDM_SPLIT_FILES[split]
-        if path.exists() and not force and old.get("source") == stamp["source"]:
+        why = _check_kept(path, files.get(path.name))
+        if why is None and not force:
             written[split] = (path, "kept")
             continue
-        _atomic_save(path, **edm_arrays(split))
-        written[split] = (path, "written")
+        files[path.name] = _atomic_save(path, **edm_arrays(split))
+        record()
+        written[split] = (path, "repaired" if why == "damaged" and same_source else "written")
     if smiles:
         path = out / "qm9_smiles.pickle"
-        if path.exists() and not force and old.get("smiles") == stamp["smiles"] and old.get("source") == stamp["source"]:
+        why = _check_kept(path, files.get(path.name))
+        if why is None and not force and old.get("smiles") == stamp["smiles"]:
             written["smiles"] = (path, "kept")
         else:
-            tmp = path.with_suffix(".tmp")
-            with open(tmp, "wb") as f:
-                pickle.dump(train_smiles(), f)
-            os.replace(tmp, path)
-            written["smiles"] = (path, "written")
-    stamp_path.write_text(json.dumps(stamp))
+            write_bytes_atomic(path, pickle.dumps(list(train_smiles())))
+            files[path.name] = _sha256(path)
+            record()
+            written["smiles"] = (path, "repaired" if why == "damaged" and same_source else "written")
+    record()
     return written
 
 
@@ -372,15 +420,19 @@ def write_arrays(out_dir, splits=SPLITS, force: bool = False) -> dict:
     charges, num_atoms, index``."""
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    clean_temporaries(out)
     written = {}
     for split in splits:
         split = _check_split(split)
         path = out / f"qm9_{split}.npz"
-        stamp = out / f".qm9_{split}.source"
-        if path.exists() and not force and stamp.exists() and stamp.read_text() == _source_key():
+        stamp_path = out / f".qm9_{split}.source"
+        stamp = _read_stamp(stamp_path)
+        same_source = stamp.get("source") == _source_key()
+        why = _check_kept(path, stamp.get("sha256") if same_source else None)
+        if why is None and not force:
             written[split] = (path, "kept")
             continue
-        _atomic_save(path, **load_split(split))
-        stamp.write_text(_source_key())
-        written[split] = (path, "written")
+        sha = _atomic_save(path, **load_split(split))
+        write_text_atomic(stamp_path, json.dumps({"source": _source_key(), "sha256": sha}))
+        written[split] = (path, "repaired" if why == "damaged" and same_source else "written")
     return written

@@ -252,9 +252,9 @@ def _reference_file(p: pathlib.Path) -> list:
     if isinstance(obj, (set, frozenset, tuple)):
         obj = list(obj)
     if not isinstance(obj, list) or not all(isinstance(x, str) for x in obj):
-        bad = type(obj).__name__ if not isinstance(obj, list) else \
-            type(next(x for x in obj if not isinstance(x, str))).__name__
-        raise InputFileError(f"{what}: expected a list of SMILES strings, found {bad} entries")
+        bad = f"a {type(obj).__name__}" if not isinstance(obj, list) else \
+            f"a list with a {type(next(x for x in obj if not isinstance(x, str))).__name__} entry"
+        raise InputFileError(f"{what}: expected a list of SMILES strings, found {bad}")
     if not obj:
         raise InputFileError(f"{what}: holds no SMILES; novelty against nothing would be 100 %")
     return obj
@@ -276,7 +276,7 @@ def load_reference(reference) -> set | None:
             return set(train_smiles())
         p = pathlib.Path(s)
         if not p.exists():
-            raise FileNotFoundError(f"reference SMILES file not found: {s}")
+            raise FileNotFoundError(f"--reference {s}: no such file (give 'qm9' or a SMILES file)")
         if not p.is_file():
             from ..errors import InputFileError
 
