@@ -52,7 +52,7 @@ def import_plugin(spec: str):
             sys.modules[name] = module
             try:
                 mspec.loader.exec_module(module)
-            except Exception as exc:
+            except (Exception, SystemExit) as exc:  # a plugin's sys.exit() must not end stomax silently
                 sys.modules.pop(name, None)
                 raise BenchConfigError(_failed(spec, exc)) from exc
             except BaseException:
@@ -66,9 +66,29 @@ def import_plugin(spec: str):
                 raise BenchConfigError(f"--plugin {spec}: no module named {exc.name!r}; give an "
                                        "importable module name or a path to a .py file") from exc
             raise BenchConfigError(_failed(spec, exc)) from exc
-        except Exception as exc:
+        except (Exception, SystemExit) as exc:
             raise BenchConfigError(_failed(spec, exc)) from exc
     pm = get_plugin_manager()
     if not pm.is_registered(module):
+        _check_declarations(spec, module)
         pm.register(module, name=f"bench-plugin:{spec}")
     return module
+
+
+def _check_declarations(spec: str, module) -> None:
+    """``stomax_adapters()`` / ``stomax_samplers()`` of a plugin must return a list of named
+    objects; check it before registering, so a broken plugin is named here and breaks nothing
+    else."""
+    for hook, what in (("stomax_adapters", "adapters"), ("stomax_samplers", "sampler specs")):
+        fn = getattr(module, hook, None)
+        if not callable(fn):
+            continue
+        try:
+            items = fn() or []
+            items = list(items)
+        except Exception as exc:  # noqa: BLE001 - a plugin's own bug
+            raise BenchConfigError(_failed(spec, exc).replace("importing it", f"its {hook}()")) from exc
+        bad = [x for x in items if not isinstance(getattr(x, "name", None), str)]
+        if bad:
+            raise BenchConfigError(f"--plugin {spec}: {hook}() must return a list of {what} (objects with a "
+                                   f"name), got {type(bad[0]).__name__}; fix the plugin or leave out --plugin")

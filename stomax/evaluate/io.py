@@ -70,7 +70,10 @@ def _read_xyz(path, decoder):
     """Concatenated XYZ blocks, read strictly: the format is positional, so one wrong atom
     count would shift every later molecule; any structural fault refuses the file, naming the
     line (coordinates that parse, including nan/inf, are scored as they are)."""
-    lines = pathlib.Path(path).read_text(errors="replace").splitlines()
+    text = pathlib.Path(path).read_text(errors="replace")
+    if "\x00" in text:
+        raise MoleculeFileError(f"{path}: binary data (NUL bytes): not an XYZ file")
+    lines = text.splitlines()
     mols = []
     k, L = 0, len(lines)
     prev = None  # (line number, count) of the previous block's header
