@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import errno
+import hashlib
 import json
 import os
 import re
@@ -162,6 +163,14 @@ def clean_temporaries(folder, recursive: bool = False, all_pids: bool = False) -
         except OSError:
             continue
     return removed
+
+
+def sha256_file(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def utc_stamp() -> str:

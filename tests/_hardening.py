@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -102,3 +103,29 @@ def remount(path: Path, *opts: str) -> None:
 def temporaries(root: Path) -> list[Path]:
     """Temporary files stomax (this or an older version) left under ``root``."""
     return [p for p in root.rglob("*") if ".stomax-tmp-" in p.name or p.name.endswith((".tmp", ".tmp.npz"))]
+
+
+def break_deflate(path: Path) -> Path:
+    """Break the deflate stream of the first member of a compressed .npz (reading raises zlib.error)."""
+    b = bytearray(path.read_bytes())
+    fn_len, ex_len = struct.unpack("<HH", b[26:30])
+    b[30 + fn_len + ex_len:30 + fn_len + ex_len + 3] = b"\xff\xff\xff"
+    path.write_bytes(bytes(b))
+    return path
+
+
+def unregister_plugins():
+    """Take out the modules --plugin registered in this process."""
+    from stomax.plugins import get_plugin_manager
+
+    pm = get_plugin_manager()
+    for name, plugin in list(pm.list_name_plugin()):
+        if name and name.startswith("bench-plugin:"):
+            pm.unregister(plugin)
+
+
+@pytest.fixture(autouse=True)
+def unregister_bench_plugins():
+    """After each test (import this fixture into a test module to use it)."""
+    yield
+    unregister_plugins()

@@ -13,21 +13,12 @@ import time
 import numpy as np
 import pytest
 
-from _hardening import FAKE, assert_ok, assert_refused, run, temporaries
+from _hardening import unregister_bench_plugins  # noqa: F401
+from _hardening import FAKE, assert_ok, assert_refused, run, temporaries, unregister_plugins
 from stomax import _io
-from stomax.plugins import get_plugin_manager
 
 BENCH = ("bench", "--plugin", FAKE, "--model", "benchfake", "--no-progress", "--no-data-row",
          "--samplers", "default,stomax", "--n-samples", 20, "--shard-size", 5)
-
-
-@pytest.fixture(autouse=True)
-def _unregister_bench_plugins():
-    yield
-    pm = get_plugin_manager()
-    for name, plugin in list(pm.list_name_plugin()):
-        if name and name.startswith("bench-plugin:"):
-            pm.unregister(plugin)
 
 
 def rows(out):
@@ -39,10 +30,7 @@ def rows(out):
 def clean_numbers(tmp_path_factory):
     out = tmp_path_factory.mktemp("clean") / "run"
     assert_ok(run(*BENCH, "--out", out))
-    pm = get_plugin_manager()
-    for name, plugin in list(pm.list_name_plugin()):
-        if name and name.startswith("bench-plugin:"):
-            pm.unregister(plugin)
+    unregister_plugins()
     return rows(out)
 
 

@@ -5,25 +5,16 @@ chmod otherwise)."""
 from __future__ import annotations
 
 import json
-import struct
 
 import numpy as np
 import pytest
 
-from _hardening import (FAKE, FIX, assert_ok, assert_refused, read_only_dir, remount, run, temporaries,
+from _hardening import unregister_bench_plugins  # noqa: F401
+from _hardening import (FAKE, break_deflate, FIX, assert_ok, assert_refused, read_only_dir, remount, run, temporaries,
                         tmpfs)
 from stomax.plugins import get_plugin_manager
 
 BENCH = ("bench", "--plugin", FAKE, "--model", "benchfake", "--no-progress", "--no-data-row")
-
-
-@pytest.fixture(autouse=True)
-def _unregister_bench_plugins():
-    yield
-    pm = get_plugin_manager()
-    for name, plugin in list(pm.list_name_plugin()):
-        if name and name.startswith("bench-plugin:"):
-            pm.unregister(plugin)
 
 
 def files(root):
@@ -97,13 +88,6 @@ def test_eval_molecules_into_a_read_only_folder_fails_before_scoring(tmp_path):
 
 # ------------------------------------------------------------------ corrupt files on disk
 
-def _break_deflate(path):
-    b = bytearray(path.read_bytes())
-    fn_len, ex_len = struct.unpack("<HH", b[26:30])
-    b[30 + fn_len + ex_len:30 + fn_len + ex_len + 3] = b"\xff\xff\xff"
-    path.write_bytes(bytes(b))
-
-
 def test_bench_report_on_a_shard_written_corrupt(tmp_path):
     """A shard whose compressed member is broken although its manifest matches it (written so,
     e.g. by a failing disk): the report names the shard and the fix, no zlib traceback."""
@@ -111,7 +95,7 @@ def test_bench_report_on_a_shard_written_corrupt(tmp_path):
 
     assert_ok(run(*BENCH, "--samplers", "stomax", "--n-samples", 10, "--out", tmp_path / "run"))
     npz = next((tmp_path / "run").rglob("s0_*.npz"))
-    _break_deflate(npz)
+    break_deflate(npz)
     man = npz.with_suffix(".json")
     m = json.loads(man.read_text())
     m["samples_sha256"] = sha256_file(npz)
@@ -125,7 +109,7 @@ def test_bench_report_on_a_shard_written_corrupt(tmp_path):
 def test_eval_on_a_bench_shard_with_a_corrupt_member(tmp_path):
     assert_ok(run(*BENCH, "--samplers", "stomax", "--n-samples", 10, "--out", tmp_path / "run"))
     npz = next((tmp_path / "run").rglob("s0_*.npz"))
-    _break_deflate(npz)
+    break_deflate(npz)
     assert_refused(run("eval", npz), npz.name, "zlib.error")
 
 

@@ -6,12 +6,11 @@ from __future__ import annotations
 import json
 import os
 import pickle
-import struct
 
 import numpy as np
 import pytest
 
-from _hardening import FIX, assert_ok, assert_refused, run, stomax_subprocess
+from _hardening import FIX, assert_ok, break_deflate, assert_refused, run, stomax_subprocess
 from stomax.evaluate import evaluate
 
 METHANE = "5\nmethane\nC 0 0 0\nH 0.63 0.63 0.63\nH -0.63 -0.63 0.63\nH -0.63 0.63 -0.63\nH 0.63 -0.63 -0.63\n"
@@ -40,11 +39,7 @@ def _corrupt_deflate(tmp, s):
     reading it raises zlib.error."""
     p = tmp / "zlib.npz"
     np.savez_compressed(p, **s)
-    b = bytearray(p.read_bytes())
-    fn_len, ex_len = struct.unpack("<HH", b[26:30])
-    b[30 + fn_len + ex_len:30 + fn_len + ex_len + 3] = b"\xff\xff\xff"
-    p.write_bytes(bytes(b))
-    return p
+    return break_deflate(p)
 
 
 def _crc(tmp, s):
@@ -300,3 +295,19 @@ def test_edm_style_smiles_pickles_are_read(tmp_path, protocol):
     s = tmp_path / "set.pickle"
     s.write_bytes(pickle.dumps({"C", "CC"}, protocol=protocol))
     assert_ok(run("eval", FIX / "qm9_sample.xyz", "--reference", s))
+
+
+def test_every_file_is_checked_before_any_is_scored(tmp_path, sample, monkeypatch):
+    """A bad second file is refused before the first is scored (no scoring time is lost)."""
+    import stomax.evaluate.core as core
+
+    calls = []
+    real = core.evaluate
+    monkeypatch.setattr(core, "evaluate", lambda *a, **k: calls.append(1) or real(*a, **k))
+    import stomax.evaluate.io as io
+
+    monkeypatch.setattr(io, "evaluate", core.evaluate)
+    bad = _npz(tmp_path, "bad.npz", positions=sample["positions"], atom_types=sample["atom_types"] + 0.5,
+               node_mask=sample["node_mask"])
+    assert_refused(run("eval", FIX / "qm9_sample.npz", bad), "bad.npz", "atom_types")
+    assert calls == []

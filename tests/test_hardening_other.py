@@ -10,20 +10,11 @@ import time
 
 import pytest
 
+from _hardening import unregister_bench_plugins  # noqa: F401
 from _hardening import FAKE, FIX, assert_ok, assert_refused, run
 from stomax import _io
 from stomax.bench.executors import check_ray_address
 from stomax.bench.grid import BenchConfigError
-from stomax.plugins import get_plugin_manager
-
-
-@pytest.fixture(autouse=True)
-def _unregister_bench_plugins():
-    yield
-    pm = get_plugin_manager()
-    for name, plugin in list(pm.list_name_plugin()):
-        if name and name.startswith("bench-plugin:"):
-            pm.unregister(plugin)
 
 
 def _free_port() -> int:

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
-import hashlib
 import json
 import os
 import zipfile
@@ -29,8 +28,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .._io import (atomic_path, clean_temporaries, os_error_message, set_aside, utc_stamp,  # noqa: F401
-                   write_json_atomic, write_text_atomic)
+from .._io import (atomic_path, clean_temporaries, os_error_message, set_aside, sha256_file,  # noqa: F401
+                   utc_stamp, write_json_atomic, write_text_atomic)
 from ..errors import OutputError, StomaxError
 from .grid import canonical, canonical_json
 
@@ -50,14 +49,6 @@ RESAMPLE_HINT = ("rerun the same `stomax bench` command: it sets a damaged shard
 
 def utcnow() -> str:
     return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def write_molecules_npz(path: Path, arrays: dict) -> None:

@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from .._io import atomic_path, clean_temporaries, write_bytes_atomic, write_text_atomic
+from .._io import atomic_path, clean_temporaries, sha256_file, write_bytes_atomic, write_text_atomic
 
 __all__ = [
     "SPLITS", "SPLIT_SIZES", "ATOM_DECODER", "CHARGE_TO_TYPE", "MAX_ATOMS",
@@ -122,15 +122,7 @@ def _atomic_save(path: pathlib.Path, **arrays) -> str:
     """Write an .npz atomically; returns its sha256 (recorded so that a rerun checks content)."""
     with atomic_path(path, suffix=".npz") as tmp:
         np.savez(tmp, **arrays)
-    return _sha256(path)
-
-
-def _sha256(path: pathlib.Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    return sha256_file(path)
 
 
 def _read_stamp(path: pathlib.Path) -> dict:
@@ -149,7 +141,7 @@ def _check_kept(path: pathlib.Path, recorded: str | None) -> str | None:
     if not recorded:
         return "no content record"
     try:
-        return None if _sha256(path) == recorded else "damaged"
+        return None if sha256_file(path) == recorded else "damaged"
     except OSError:
         return "damaged"
 
@@ -407,7 +399,7 @@ def write_edm_layout(out_dir, splits=SPLITS, smiles: bool = True, force: bool = 
             written["smiles"] = (path, "kept")
         else:
             write_bytes_atomic(path, pickle.dumps(list(train_smiles())))
-            files[path.name] = _sha256(path)
+            files[path.name] = sha256_file(path)
             record()
             written["smiles"] = (path, "repaired" if why == "damaged" and same_source else "written")
     record()

@@ -32,8 +32,8 @@ def eval_command(files, dataset, protocol, reference, as_json, per_molecule, n_j
     from stomax._io import atomic_path, require_writable_folder
     from stomax.errors import StomaxError
     from stomax.evaluate import merge_reports
-    from stomax.evaluate.core import evaluate, load_reference
-    from stomax.evaluate.io import read_molecules
+    from stomax.evaluate.core import load_reference
+    from stomax.evaluate.io import evaluate_file, read_molecules
 
     try:
         _refuse_duplicates(files)
@@ -45,15 +45,9 @@ def eval_command(files, dataset, protocol, reference, as_json, per_molecule, n_j
             click.echo(f"warning: {w}", err=True)
         reports = []
         for f, d in parsed:
-            fc = d.get("formal_charges")
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")  # the report carries them; printed once below
-                    r = evaluate(d["positions"], d["atom_types"], d.get("node_mask"), dataset=dataset,
-                                 protocol=protocol, n_jobs=n_jobs,
-                                 formal_charges=fc if protocol == "revisited" else None)
-            except ValueError as e:
-                raise click.ClickException(f"{f}: {e}") from None
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # the report carries them; printed once below
+                r = evaluate_file(f, dataset=dataset, protocol=protocol, n_jobs=n_jobs, molecules=d)
             r.warnings = [f"{f}: {w}" for w in r.warnings]
             reports.append(r)
         rep = merge_reports(reports, reference_smiles=ref) if (len(reports) > 1 or ref is not None) else reports[0]
@@ -91,15 +85,11 @@ def _refuse_duplicates(files) -> None:
 
 def _same_content_warnings(files) -> list[str]:
     """Different files with identical bytes (a copied shard) are scored, with a warning."""
-    import hashlib
+    from stomax._io import sha256_file
 
     by_hash = {}
     for f in files:
-        h = hashlib.sha256()
-        with open(f, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
-        by_hash.setdefault(h.hexdigest(), []).append(f)
+        by_hash.setdefault(sha256_file(f), []).append(f)
     return [f"{', '.join(group)} have identical contents: their molecules are counted "
             f"{len(group)} times (uniqueness over the merged set drops)"
             for group in by_hash.values() if len(group) > 1]

@@ -3,8 +3,10 @@
 ``read_molecules(path, dataset=...)`` returns a dict of padded arrays
 (``positions`` (M,N,3), ``atom_types`` (M,N) indices into the dataset's atom
 decoder, -1 for an element the decoder lacks, ``node_mask`` (M,N) bool,
-optionally ``charges`` / ``formal_charges``) plus ``errors``: {molecule index:
-reason} for entries that could not be parsed (they are scored as invalid).
+optionally ``charges`` / ``formal_charges``).  A file that cannot be read exactly as it is
+(malformed XYZ block or SDF record, no molecules, no ``node_mask``, a corrupt array, not a
+regular file) raises :class:`MoleculeFileError` naming the file and the line, record or array:
+nothing is guessed, so no molecule is silently dropped, shifted or invented.
 """
 from __future__ import annotations
 
@@ -114,7 +116,7 @@ def _read_xyz(path, decoder):
         mols.append((t, np.asarray(p, dtype=np.float64).reshape(-1, 3), [0] * len(t)))
         prev = (k + 1, n)
         k += 2 + n
-    return mols, {}
+    return mols
 
 
 def _read_sdf(path, decoder):
@@ -151,7 +153,7 @@ def _read_sdf(path, decoder):
         t = [_symbol_index(a.GetSymbol(), decoder) for a in m.GetAtoms()]
         q = [a.GetFormalCharge() for a in m.GetAtoms()]
         mols.append((t, np.asarray(pos, dtype=np.float64).reshape(-1, 3), q))
-    return mols, {}
+    return mols
 
 
 def _read_npz(path):
@@ -204,15 +206,18 @@ def read_molecules(path, dataset: str = "qm9") -> dict:
     decoder = tables.DECODERS[_norm_dataset(dataset)]
     if fmt == "npz":
         out = _read_npz(path)
-        out["errors"] = {}
+        try:  # shapes and dtypes now, so a bad file is refused before any file is scored
+            coerce_inputs(out["positions"], out["atom_types"], out["node_mask"], decoder)
+        except ValueError as e:
+            raise MoleculeFileError(f"{path}: {e}") from None
         M = np.shape(out["positions"])[0] if np.ndim(out["positions"]) else 0
     else:
         try:
-            mols, errors = (_read_xyz if fmt == "xyz" else _read_sdf)(path, decoder)
+            mols = (_read_xyz if fmt == "xyz" else _read_sdf)(path, decoder)
         except OSError as e:
             raise MoleculeFileError(f"{path}: cannot read it ({e.strerror or e})") from None
         P, T, Q, mask = _pad(mols)
-        out = {"positions": P, "atom_types": T, "node_mask": mask, "errors": errors}
+        out = {"positions": P, "atom_types": T, "node_mask": mask}
         if fmt == "sdf":
             out["formal_charges"] = Q
         M = len(mols)
@@ -311,17 +316,14 @@ def write_sdf(path, positions, atom_types, node_mask=None, dataset: str = "qm9")
 
 
 def evaluate_file(path, dataset: str = "qm9", protocol: str = "edm", reference_smiles=None,
-                  n_jobs: int | None = None):
-    """Read a molecule file and score it; unreadable entries count as invalid."""
-    d = read_molecules(path, dataset=dataset)
+                  n_jobs: int | None = None, molecules: dict | None = None):
+    """Read a molecule file (or take ``molecules``, what :func:`read_molecules` returned for it)
+    and score it.  Arrays the evaluator refuses raise :class:`MoleculeFileError` naming the file."""
+    d = read_molecules(path, dataset=dataset) if molecules is None else molecules
     fc = d.get("formal_charges")
     try:
-        rep = evaluate(d["positions"], d["atom_types"], d.get("node_mask"), dataset=dataset,
-                       protocol=protocol, reference_smiles=reference_smiles, n_jobs=n_jobs,
-                       formal_charges=fc if protocol == "revisited" else None)
+        return evaluate(d["positions"], d["atom_types"], d.get("node_mask"), dataset=dataset,
+                        protocol=protocol, reference_smiles=reference_smiles, n_jobs=n_jobs,
+                        formal_charges=fc if protocol == "revisited" else None)
     except ValueError as e:
         raise MoleculeFileError(f"{path}: {e}") from None
-    for idx, reason in d["errors"].items():
-        if idx < len(rep.molecules):
-            rep.molecules[idx].reason = reason
-    return rep
