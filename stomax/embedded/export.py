@@ -11,12 +11,12 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 import pathlib
 import platform
 
 import torch
 
+from .._io import atomic_path
 from .model import EGNNDynamics, count_parameters
 
 WEIGHTS_DIR = pathlib.Path(__file__).resolve().parent / "weights"
@@ -40,9 +40,8 @@ def export(run_dir: str, out_dir: pathlib.Path = WEIGHTS_DIR, name: str = "qm9_s
     sd = {k: v.detach().clone().contiguous() for k, v in net.state_dict().items()}
     out_dir.mkdir(parents=True, exist_ok=True)
     pt = out_dir / f"{name}.pt"
-    tmp = pt.with_suffix(".pt.tmp")
-    torch.save(sd, tmp)
-    os.replace(tmp, pt)
+    with atomic_path(pt) as tmp:
+        torch.save(sd, tmp)
     a = cfg["args"]
     info = {
         "name": name,

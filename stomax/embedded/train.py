@@ -134,9 +134,10 @@ def diffusion_loss(model, sched, x, h, gen, low_t=None):
 
 
 def _atomic_torch_save(obj, path):
-    tmp = path + ".tmp%d" % os.getpid()
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    from stomax._io import atomic_path
+
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def _parse_stop(s):
