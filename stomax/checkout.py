@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from . import __version__
+from ._io import write_bytes_atomic
 from .errors import PatchError
 from .params import split_sampler_params
 from .plugins import get_adapter
@@ -44,20 +45,7 @@ def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def _atomic_write(path: Path, data: bytes, mode: int | None = None) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        if mode is not None:
-            os.chmod(tmp, mode)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+_atomic_write = write_bytes_atomic
 
 
 def make_config(repo: str, sampler: str, params: dict[str, Any]) -> dict[str, Any]:
@@ -168,6 +156,10 @@ def unpatch(path, force: bool = False) -> PatchState:
         raise PatchError(f"{target} changed since `stomax patch`; your edits would be lost. "
                          f"Re-run with --force to restore the original (the edited file is kept as "
                          f"{target.name}.stomax-edited), or restore it yourself from {state.backup}")
+    if not state.backup.is_file():
+        raise PatchError(f"the backup {state.backup} is missing, so stomax cannot restore "
+                         f"{state.module_file}; restore it with `git -C {root} checkout -- {state.module_file}` "
+                         f"and remove {root / STATE_DIR}")
     original = state.backup.read_bytes()
     if _sha256(original) != state.original_sha256:
         raise PatchError(f"the backup {state.backup} is damaged; restore {state.module_file} with git")
