@@ -38,7 +38,7 @@ from stomax.errors import AdapterError, PatchError, SamplerValueError
 from stomax.grid import lattice_grid
 from stomax.noise import PerMoleculeNoise, as_mask, draw_num_atoms
 
-from . import _upstream
+from stomax import compat
 
 N_DIMS = 3
 
@@ -286,7 +286,7 @@ class EDMAdapter(Adapter):
         args.cuda = str(device).startswith("cuda")
         args.device = torch.device(device)
         with self.shims():
-            qm9_models, qm9_sampling, datasets_config = _upstream.import_checkout(
+            qm9_models, qm9_sampling, datasets_config = compat.import_checkout(
                 root, ["qm9.models", "qm9.sampling", "configs.datasets_config"])
             dataset_info = datasets_config.get_dataset_info(args.dataset, args.remove_h)
             module, nodes_dist, prop_dist = qm9_models.get_model(args, args.device, dataset_info, None)
@@ -299,7 +299,7 @@ class EDMAdapter(Adapter):
 
         describe = {
             "adapter": self.name, "checkpoint": str(model_path / fn),
-            "checkpoint_sha256": sha256_file(model_path / fn), "upstream_commit": _upstream.git_commit(root),
+            "checkpoint_sha256": sha256_file(model_path / fn), "upstream_commit": compat.git_commit(root),
             "dataset": getattr(args, "dataset", None), "timesteps": int(getattr(module, "T", 0)) or None,
             "noise_schedule": getattr(args, "diffusion_noise_schedule", None),
             "include_charges": bool(getattr(args, "include_charges", False))}

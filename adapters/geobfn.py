@@ -1,92 +1,25 @@
 """stomax adapter for GeoBFN (AlgoMole/GeoBFN, ``core/model/bfn/bfn_base.py``).
 
-What is patched
----------------
 GeoBFN's whole sampling loop is ``bfn4MolEGNN.forward(n_nodes, edge_index, sample_steps=None,
-edge_attr=None, segment_ids=None)``; the network is ``interdependency_modeling``.  The patch
-replaces ``forward`` with the same signature and the same return value (the list of
-``(coords, charge)`` x0-predictions, one per step plus the final t = 1 call) and leaves the rest
-native: the prior (all zeros), the network calls (at ``max(t, t_min)``, as upstream), the +-10
-clamp and zero-CoM projection of the input means at the top of every step, the nearest-bin-centre
-charge decode and the final t = 1 call.  Without CUDA, the hard-coded ``cuda`` devices of
-``bfn4MolEGNN.__init__`` are mapped to the CPU while a patch is active (see CPU below).
+edge_attr=None, segment_ids=None)``; the patch replaces it, same signature and return value
+(the list of ``(coords, charge)`` x0 predictions, one per step plus the final t = 1 call), with
+:func:`stomax.loop.sample` over the joint state ``[coordinates | charge]`` (two continuous BFN
+variables, sigma1 = ``sigma1_coord`` and ``sigma1_charges``; the BFN mapping, the t = 0 traps
+and the options ``first_step`` / ``clamp_sender`` / ``grid`` are in :mod:`stomax.bfn`).  What
+stays native: the all-zero prior, the network ``interdependency_modeling`` at ``max(t, t_min)``,
+the +-10 clamp and zero-CoM projection of the input means at the top of every step
+(``before_step``), the nearest-bin-centre charge decode, the final t = 1 call, and for
+``default`` the +-10 clamp of the coordinate sender sample (``shape_noise``) and the RNG order
+(coordinate noise, then charge noise).
 
-The mapping (x0-form)
----------------------
-BFN time runs 0 -> 1 (noise decreases).  For each continuous BFN variable with accuracy
-``sigma1`` (coordinates: ``model.sigma1_coord``, 0.001 in the configs; the scalar charge
-variable: ``model.sigma1_charges``, 0.15): ``x_t`` = the BFN input mean ``mu``,
-``mu_t = gamma(t) = 1 - sigma1^(2t)``, ``sigma_t = sqrt(mu_t (1 - mu_t))``.  The network predicts
-``x0_hat`` (coordinates: ``coord_pred``; charge: with ``charge_discretised_loss`` the nearest of
-the ``bins`` bin centres to the predicted expectation, as upstream does, else the continuous
-prediction) and the adapter passes it to the core with ``eps_hat = (x_t - mu_t x0_hat) /
-sigma_t`` (0 where ``sigma_t = 0``).  Each step ``t_{i-1} -> t_i`` takes its coefficients at the
-grid times themselves (``t_0 = 0``: ``mu_t = sigma_t = 0``, the BFN prior with accuracy 1),
-exactly like upstream's Bayesian update, while the network sees ``max(t, t_min)``.
-
-Native = ``markov`` mean + ``posterior`` variance exactly (upstream's Bayesian update).
-``stomax.sampler("default")`` reproduces it, including the clamp of the coordinate sender
-sample ``y = x0_hat + N(0, 1/alpha)`` to +-10 (``clamp_sender``; it fires often at 1000 steps)
-and upstream's RNG order (per step: coordinate noise ``(n_nodes, 3)`` then charge noise
-``(n_nodes, 1)``, from the global torch RNG).  The rule applies to coordinates and charges alike.
-
-The t = 0 traps (SPEC 5.3)
---------------------------
-* ``mu_t = sigma_t = 0`` at t = 0: no division by ``mu_t`` anywhere (x0-form); ``eps_hat = 0``
-  and ``gamma_markov = 0`` there.
-* The first ``sde`` step adds no noise: ``2 sigma_t (sigma_s - gamma) = 0`` at ``sigma_t = 0``
-  (same for UniGEM's ``2 sigma_t sigma_s``), and ``ddim`` never adds noise.  From the all-zero
-  prior an equivariant network predicts ``x0_hat = 0``, so that step returns all zeros; with
-  ``ddim`` the chain never moves and every atom would end at the origin.  What stomax does: with
-  the default option ``first_step="posterior"``, the first step out of ``sigma_t = 0`` is drawn
-  from the exact marginal ``N(mu_s x0_hat, sigma_s^2)`` (the native first step: Markov mean,
-  posterior variance, times the sampler's temperature) whenever the chosen sampler's own
-  variance there is 0; all later steps use the chosen sampler.  ``first_step="family"`` keeps
-  the sampler's own first step; stomax then warns (``StomaxWarning``), and warns again if the
-  sample ends with every atom at the origin.  ``default`` / ``markov`` + ``posterior`` are never
-  changed (their first step already has variance ``sigma_s^2``).
-
-Options (``stomax.use(model, "stomax", options={...})`` or ``--param K=V``)
--------------------------------------------------------------------------
-``first_step`` (``"posterior"`` | ``"family"``), ``clamp_sender`` (bool, default: True only for
-``default``), ``grid`` (explicit BFN times ``0 = t_0 < ... < t_n = 1``, checked for strictly
-increasing SNR; default ``i / sample_steps``).  Any step count works.
-
-CPU and dependencies (the upstream files stay untouched)
---------------------------------------------------------
-* ``torch_scatter`` (needed by ``bfn_base.py``) has no PyPI wheels and often fails to build:
-  if it is missing, :meth:`GeoBFNAdapter.prepare_runtime` puts a pure-torch stand-in
-  (``scatter``/``scatter_mean``/... with ``Tensor.scatter_reduce``) into ``sys.modules``.  For
-  training install the real one: ``pip install torch_scatter -f
-  https://data.pyg.org/whl/torch-<torch version>+cpu.html`` (or ``+cu121`` etc.).
-  :func:`import_bfn_base` (used by ``load_model`` and the tests) also stands in, import-only,
-  for ``torchdiffeq``, ``absl`` and ``torch_geometric`` when they are missing (``bfn_base``
-  imports them but the sampling path does not use them); GeoBFN's own scripts need the real
-  ``torch_geometric``, ``pytorch_lightning``, ``absl-py``, ``torchdiffeq``, ``wandb``...
-* hard-coded CUDA: ``bfn4MolEGNN.__init__`` defaults to ``device="cuda"`` and builds
-  ``torch.linspace(..., device="cuda:0")``.  Without CUDA, while a stomax patch is active
-  (``stomax patch/run`` activate it as soon as ``bfn_base`` is imported) ``__init__`` runs with
-  ``device="cpu"`` and that ``linspace`` on the CPU; :func:`build_model` does the same.
-* ``torch.load`` (GeoBFN's ``RecoverCallback`` calls ``torch.load(ckpt_path)`` on Lightning
-  checkpoints, which pickle the config, and its ``QM9`` dataset loads pickled ``Data``): inside
-  :meth:`GeoBFNAdapter.runtime` (a patched process, ``load_model``) it defaults to
-  ``weights_only=False`` (trusted files only) and, without CUDA, ``map_location="cpu"``.
-* ``geobfn_train.py --test`` ends in ``core/evaluation/visualization.py``, which uses
-  ``Axes3D.w_xaxis`` (removed in matplotlib 3.8): aliased to ``xaxis`` when missing.
-* When these run: ``stomax run --repo geobfn`` loads this plugin before GeoBFN's ``bfn_base``
-  is imported and runs :meth:`GeoBFNAdapter.prepare_runtime` then, so a missing
-  ``torch_scatter`` is stood in.  ``stomax patch`` appends its hook line at the end of
-  ``bfn_base.py``, after ``from torch_scatter import scatter_mean``: on a machine without
-  torch_scatter use ``stomax run`` (or install torch_scatter).  The ``cuda`` devices and
-  ``torch.load`` are handled in both modes (they are used after the import).
-
-Running GeoBFN's own evaluation on CPU (random-weight or trained checkpoint; from a directory
-holding ``dataset/qm9/{train,valid,test}.npz`` -- e.g. ``stomax data qm9 --out dataset/qm9`` --
-and ``logs/${LOGNAME}_geobfn/<exp>/checkpoints/last.ckpt``)::
-
-    stomax run --repo geobfn --sampler stomax -- \
-        python GEOBFN/geobfn_train.py --config_file GEOBFN/configs/bfn4molgen.yaml \
-        --test --no_wandb --exp_name <exp> --sample_steps 50 --eval_data_num 1000
+Upstream quirks, handled inside :meth:`GeoBFNAdapter.runtime` (the upstream files stay
+untouched; everything is restored after the block): a pure-torch ``torch_scatter`` and
+import-only ``torch_geometric`` / ``torchdiffeq`` / ``absl`` where they are missing; the
+hard-coded ``device="cuda"`` / ``linspace(device="cuda:0")`` of ``__init__`` on the CPU without
+CUDA; ``torch.load`` defaulting to ``weights_only=False`` (Lightning checkpoints pickle their
+config: trusted files only); ``Axes3D.w_xaxis`` (gone in matplotlib 3.8) for its plotting.
+GeoBFN's own scripts need the real ``torch_geometric``, ``pytorch_lightning``, ``absl-py``,
+``torchdiffeq``; for training the real ``torch_scatter``.
 """
 from __future__ import annotations
 
@@ -105,8 +38,8 @@ from stomax.adapter import Adapter, LoadedModel, PatchPoint
 from stomax.errors import AdapterError
 from stomax.noise import FlatNoise, draw_num_atoms
 
-from . import _bfn_common as bfn
-from . import _upstream
+from stomax import bfn
+from stomax import compat
 
 __all__ = ["GeoBFNAdapter", "ADAPTER", "geobfn_forward", "import_bfn_base", "build_model"]
 
@@ -180,7 +113,7 @@ def import_bfn_base(checkout) -> types.ModuleType:
     root = ADAPTER.verify_checkout(Path(checkout))
     if str(root) not in sys.path:
         sys.path.insert(0, str(root))
-    with _upstream.stand_ins() as standins:
+    with compat.stand_ins() as standins:
         try:
             return importlib.import_module(MODULE)
         except Exception as exc:  # noqa: BLE001 - turned into one clear message
@@ -196,11 +129,8 @@ def build_model(cls, *args, **kwargs):
     """Construct ``cls`` (``bfn4MolEGNN``) so that it also works without CUDA: a ``device`` of
     ``cuda`` (the upstream default) becomes ``cpu`` and the hard-coded ``cuda:0`` linspace is
     built on the CPU.  With CUDA available this is plain ``cls(*args, **kwargs)``."""
-    if len(args) >= 3:  # positional device is the 3rd parameter (in_node_nf, hidden_nf, device, ...)
-        args = (*args[:2], _upstream.cuda_to_cpu(args[2]), *args[3:])
-    else:
-        kwargs["device"] = _upstream.cuda_to_cpu(kwargs.get("device", "cuda"))
-    with _upstream.cuda_on_cpu():
+    args, kwargs = _cpu_device(args, kwargs)
+    with compat.cuda_on_cpu():
         return cls(*args, **kwargs)
 
 
@@ -239,8 +169,8 @@ class GeoBFNAdapter(Adapter):
 
     def runtime(self):
         stack = contextlib.ExitStack()
-        for shim in (_upstream.stand_ins(), _upstream.cuda_on_cpu(), _upstream.trusted_torch_load(),
-                     _upstream.matplotlib_compat()):
+        for shim in (compat.stand_ins(), compat.cuda_on_cpu(), compat.trusted_torch_load(),
+                     compat.matplotlib_compat()):
             stack.enter_context(shim)
         return stack
 
@@ -327,7 +257,7 @@ class GeoBFNAdapter(Adapter):
         module.load_state_dict(state)
         module.eval()
         describe = {"checkpoint": str(ckpt_path), "checkpoint_sha256": sha256_file(ckpt_path),
-                    "upstream_commit": _upstream.git_commit(checkout), "dataset": ds.get("name", "qm9"),
+                    "upstream_commit": compat.git_commit(checkout), "dataset": ds.get("name", "qm9"),
                     "atom_decoder": list(ds.get("atom_decoder", QM9_ATOM_DECODER)),
                     "sigma1_coord": bfn.as_float(module.sigma1_coord),
                     "sigma1_charges": bfn.as_float(module.sigma1_charges),
@@ -392,13 +322,18 @@ def _scatter_rows(out: dict, rows, sizes, **flat) -> None:
 
 def _cpu_init(native, active):
     def __init__(self, *args, **kwargs):
-        if len(args) >= 3:
-            args = (*args[:2], _upstream.cuda_to_cpu(args[2]), *args[3:])
-        else:
-            kwargs["device"] = _upstream.cuda_to_cpu(kwargs.get("device", "cuda"))
-        with _upstream.cuda_on_cpu():
+        args, kwargs = _cpu_device(args, kwargs)
+        with compat.cuda_on_cpu():
             return native(self, *args, **kwargs)
     return __init__
+
+
+def _cpu_device(args: tuple, kwargs: dict) -> tuple[tuple, dict]:
+    """``bfn4MolEGNN(in_node_nf, hidden_nf, device="cuda", ...)`` arguments with a CUDA device
+    mapped to the CPU where there is no CUDA."""
+    if len(args) >= 3:  # positional device is the 3rd parameter
+        return (*args[:2], compat.cuda_to_cpu(args[2]), *args[3:]), kwargs
+    return args, {**kwargs, "device": compat.cuda_to_cpu(kwargs.get("device", "cuda"))}
 
 
 def _full_edges(sizes) -> torch.Tensor:

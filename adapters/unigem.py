@@ -15,7 +15,7 @@ The diffusion variant is patched as EDM's (:mod:`stomax_adapters.edm`); UniGEM's
   (``uni_diffusion``), property guidance (``pesudo_context``) and annealed Langevin sampling are
   refused with a clear error;
 * importing it needs ``torch_scatter`` / ``torch_geometric`` / ... : stand-ins while loading
-  (:func:`stomax_adapters._upstream.stand_ins`), and ``gaussian_basis`` builds
+  (:func:`stomax_adapters.compat.stand_ins`), and ``gaussian_basis`` builds
   ``torch.linspace(device="cuda:0")`` on every call: on the CPU inside :meth:`runtime`.
 
 UniGEM's own ``--optimal_sampling 1`` (mean gamma = 0, its "accurate" polynomial_2 variance)
@@ -36,8 +36,9 @@ from stomax.adapter import PatchPoint
 from stomax.errors import PatchError, SamplerValueError
 from stomax.loop import Prediction
 
-from . import _bfn_common as bfn
-from . import _upstream, unigem_bfn
+from stomax import bfn
+from stomax import compat
+from . import unigem_bfn
 from .edm import N_DIMS, EDMAdapter, batch_time
 
 
@@ -58,8 +59,8 @@ class UniGEMAdapter(EDMAdapter):
 
     def runtime(self):
         stack = contextlib.ExitStack()
-        stack.enter_context(_upstream.stand_ins())
-        stack.enter_context(_upstream.cuda_on_cpu())
+        stack.enter_context(compat.stand_ins())
+        stack.enter_context(compat.cuda_on_cpu())
         return stack
 
     # ------------------------------------------------------------------------ hooks

@@ -1,51 +1,22 @@
-"""UniGEM's BFN variant (``fengshikun/UniGEM``, ``EnVariationalDiffusion.sample_bfn`` and
-``sample_bfn_optimal_sampling`` in ``equivariant_diffusion/en_diffusion.py``).
+"""UniGEM's BFN variant (``EnVariationalDiffusion.sample_bfn`` / ``sample_bfn_optimal_sampling``
+of ``fengshikun/UniGEM``): the patch points and hooks :class:`stomax_adapters.unigem.UniGEMAdapter`
+uses for BFN models.  Both methods are inline loops, each replaced as a whole (same signature,
+same ``(theta_traj, segment_ids)``) by :func:`stomax.loop.sample` over the flat state of the real
+atoms: coordinates, plus the charge BFN without the atom-type head.  Native: the all-zero prior,
+the +-10 input clamp, masking and zero CoM at the top of every step, ``bfn_pred`` at ``max(t,
+t_min)``, the head (its final call gives the atom types), the charge decode, the final call.
+The BFN mapping and options are in :mod:`stomax.bfn`.
 
-Not an adapter of its own: :class:`stomax_adapters.unigem.UniGEMAdapter` appends the points
-returned by :func:`patch_points` to its own and answers the hooks for BFN models with
-:func:`predict` and :func:`schedule`, so ``stomax.use(model, ...)`` / ``stomax patch --repo
-unigem`` cover both variants.  Both loops run through :func:`stomax.loop.sample`.
-
-Both methods are inline loops with no per-step method, so each is replaced as a whole, keeping
-its signature ``(n_samples, n_nodes, node_mask, edge_mask, context, sample_steps=1000)`` and its
-return value ``(theta_traj, segment_ids)``.  Everything except the update rule stays native:
-the all-zero prior, the +-10 input clamp, masking and zero-CoM projection at the top of every
-step, the network ``bfn_pred`` (at ``max(t, t_min)``), the atom-type head (``atom_type_pred``:
-only coordinates are sampled, the types that count come from the final call), the
-nearest-bin-centre charge decode (without the head) and the final call.
-
-Mapping: as GeoBFN (see :mod:`stomax_adapters._bfn_common` and :mod:`stomax_adapters.geobfn`):
-``x_t`` = the BFN input mean, ``mu_t = 1 - sigma1^(2t)``, ``sigma_t = sqrt(mu_t (1 - mu_t))``,
-BFN time 0 -> 1, coordinates ``sigma1 = 0.001``, charges ``sigma1 = 0.15`` (fixed in UniGEM's
-``__init__``), x0-form with the network's ``x0_hat``.
-
-Two loop conventions ("flavours"), one per upstream method:
+Two loop conventions ("flavours"), one per upstream method (option ``bfn_flavour`` overrides):
 
 ``sample_bfn`` (native BFN)
-    Step ``t_{i-1} -> t_i`` with coefficients at the grid times themselves (``t_0 = 0``: the
-    prior, ``mu = sigma = 0``), as upstream's Bayesian update.  ``default`` reproduces it
-    (Markov + posterior, the +-10 clamp of the coordinate sender sample, RNG order: coordinate
-    noise then charge noise).  The sampler applies to coordinates and (without the head) charges.
-    The t = 0 traps are handled as in GeoBFN (option ``first_step``, default ``"posterior"``).
+    Coefficients at the grid times, as GeoBFN; ``default`` reproduces it (Markov + posterior,
+    the +-10 sender clamp, coordinate noise then charge noise).
 ``optimal_sampling`` (the authors' StoMax, ``--optimal_sampling 1``)
-    Coefficients at the clamped times ``max(t, t_min)`` for both ends of the step (so
-    ``sigma_t > 0`` on the first step), two coordinate draws per step of which the first is
-    discarded (upstream draws the unused sender noise), the new coordinates clamped to +-10 and
-    projected, charges (without the head) updated natively, and ``theta_traj`` holding the new
-    state (with the head) -- all as upstream.  ``stomax.sampler("stomax", var="unigem")``
-    (``x_next = gamma_next x0_hat + sqrt(2 sigma_t sigma_next) z``) reproduces the unpatched
-    ``sample_bfn_optimal_sampling`` for the same seed; any other sampler runs in the same
-    conventions.
-
-The patched ``sample_bfn`` uses the ``sample_bfn`` flavour and the patched
-``sample_bfn_optimal_sampling`` the ``optimal_sampling`` flavour; option ``bfn_flavour``
-overrides both.  Other options: ``first_step``, ``clamp_sender`` (default: only for
-``default``), ``grid`` (explicit BFN times 0 ... 1).  ``var="unigem_accurate"`` (UniGEM's
-polynomial_2 EDM formula) is refused here: it is not defined for a BFN schedule.
-
-CPU: UniGEM's ``gaussian_basis`` builds ``torch.linspace(..., device="cuda:0")`` on every
-network call; without CUDA the patched methods run with that ``linspace`` on the CPU
-(:func:`stomax_adapters._bfn_common.cuda_linspace_on_cpu`).
+    Coordinates with float32 schedule values at ``max(t, t_min)``, an unused sender draw before
+    each coordinate draw, the new coordinates clamped to +-10 and projected, the charge updated
+    by the native rule, ``theta_traj`` holding the new state -- all as upstream.
+    ``stomax.sampler("stomax", var="unigem")`` reproduces the unpatched method for the same seed.
 """
 from __future__ import annotations
 
@@ -60,7 +31,7 @@ from stomax.errors import PatchError, SamplerValueError
 from stomax.noise import FlatNoise
 from stomax.samplers import ChannelSplit, Coefficients, make_default
 
-from . import _bfn_common as bfn
+from stomax import bfn
 
 __all__ = ["patch_points", "unigem_bfn_loop", "sample_molecules", "predict", "schedule", "FLAVOURS", "OPTIONS"]
 

@@ -44,7 +44,7 @@ def edm_cpu(P, T, mask):
         return None
     import torch
 
-    from stomax_adapters._upstream import import_checkout
+    from stomax.compat import import_checkout
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

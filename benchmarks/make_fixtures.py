@@ -46,7 +46,7 @@ def edm_reference(s):
     repo = os.environ.get("STOMAX_EDM_REPO")
     if not repo:
         return None
-    from stomax_adapters._upstream import git_commit, import_checkout
+    from stomax.compat import git_commit, import_checkout
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

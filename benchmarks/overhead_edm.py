@@ -34,7 +34,7 @@ def main(argv=None) -> float:
     import torch
 
     import stomax
-    from stomax_adapters import _upstream
+    from stomax import compat
     import upstream_models
 
     torch.set_num_threads(a.threads)

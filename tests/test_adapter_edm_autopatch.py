@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stomax_adapters import _upstream
+from stomax import compat
 import upstream_models
 
 pytestmark = pytest.mark.integration
@@ -101,7 +101,7 @@ def checkout(tmp_path_factory):
     model, _, _ = upstream_models.build_model(root, args, seed=0)
     upstream_models.save_model_dir(model, args, model_dir)
     yield root, model_dir
-    _upstream.forget_checkout(root)
+    compat.forget_checkout(root)
 
 
 def _env():

@@ -14,7 +14,7 @@ import stomax
 import stomax.grid
 import stomax.plugins
 from stomax.noise import remove_mean
-from stomax_adapters import _upstream
+from stomax import compat
 import upstream_models
 from stomax_adapters import edm as edm_mod
 
@@ -68,7 +68,7 @@ def edm(request):
     root = upstream_repo("edm")
     model, nodes_dist, info = upstream_models.build_model(root, upstream_models.tiny_args("edm", timesteps=1000))
     yield root, model, nodes_dist, info
-    _upstream.forget_checkout(root)  # later tests importing `qm9` must not get this copy by accident
+    compat.forget_checkout(root)  # later tests importing `qm9` must not get this copy by accident
 
 
 def rel(a, b):

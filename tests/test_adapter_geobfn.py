@@ -12,7 +12,7 @@ import pytest
 import torch
 
 import stomax
-from stomax_adapters import _bfn_common as bfn
+from stomax import bfn
 from stomax_adapters import geobfn
 from stomax.loop import eps_from_x0
 from stomax.samplers import Coefficients

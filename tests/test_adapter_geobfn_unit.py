@@ -12,8 +12,9 @@ import torch
 
 import stomax
 from stomax.errors import SamplerValueError, StomaxWarning
-from stomax_adapters import _bfn_common as bfn
-from stomax_adapters import _upstream, geobfn
+from stomax import bfn
+from stomax import compat
+from stomax_adapters import geobfn
 from stomax.loop import eps_from_x0
 from stomax.samplers import Coefficients
 
@@ -273,7 +274,7 @@ def test_clamp_sender_reproduces_clamped_bayesian_update():
 def test_torch_scatter_standin_matches_reference():
     x = torch.randn(7, 3)
     idx = torch.tensor([0, 0, 1, 2, 2, 2, 1])
-    with _upstream.stand_ins(["torch_scatter"]) as names:
+    with compat.stand_ins(["torch_scatter"]) as names:
         import torch_scatter
         mean = torch_scatter.scatter_mean(x, idx, dim=0)
         total = torch_scatter.scatter_add(x, idx, dim=0)
@@ -288,22 +289,22 @@ def test_torch_scatter_standin_matches_reference():
 
 def test_cuda_linspace_on_cpu():
     original = torch.linspace
-    with _upstream.cuda_on_cpu(), _upstream.cuda_on_cpu():  # nested blocks: one shim
+    with compat.cuda_on_cpu(), compat.cuda_on_cpu():  # nested blocks: one shim
         if not torch.cuda.is_available():
             assert torch.linspace(-2, 2, 16, device="cuda:0").device.type == "cpu"
     assert torch.linspace is original
-    assert _upstream.cuda_to_cpu("cuda") == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert compat.cuda_to_cpu("cuda") == ("cuda" if torch.cuda.is_available() else "cpu")
 
 
 def test_trusted_torch_load_and_matplotlib_compat_are_scoped(tmp_path):
     original = torch.load
     torch.save({"a": 1}, tmp_path / "x.pt")
-    with _upstream.trusted_torch_load():
+    with compat.trusted_torch_load():
         assert torch.load(tmp_path / "x.pt") == {"a": 1}
     assert torch.load is original
     from mpl_toolkits.mplot3d import Axes3D
     had = hasattr(Axes3D, "w_xaxis")
-    with _upstream.matplotlib_compat():
+    with compat.matplotlib_compat():
         assert hasattr(Axes3D, "w_xaxis")
     assert hasattr(Axes3D, "w_xaxis") == had
 

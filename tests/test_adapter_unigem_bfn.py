@@ -13,7 +13,7 @@ import pytest
 import torch
 
 import stomax
-from stomax_adapters import _bfn_common as bfn
+from stomax import bfn
 from stomax_adapters import unigem_bfn
 
 pytestmark = pytest.mark.integration
@@ -24,7 +24,7 @@ B, N = 2, 5
 @pytest.fixture(scope="module")
 def models():
     from conftest import upstream_repo
-    from stomax_adapters import _upstream
+    from stomax import compat
     import upstream_models
 
     repo = upstream_repo("unigem")
@@ -49,8 +49,8 @@ def _masks():
 def _native(model, method, steps, seed):
     node_mask, edge_mask = _masks()
     torch.manual_seed(seed)
-    from stomax_adapters import _upstream
-    with torch.no_grad(), _upstream.cuda_on_cpu():  # upstream's gaussian_basis uses cuda:0
+    from stomax import compat
+    with torch.no_grad(), compat.cuda_on_cpu():  # upstream's gaussian_basis uses cuda:0
         return getattr(model, method)(B, N, node_mask, edge_mask, None, sample_steps=steps)
 
 

@@ -16,7 +16,7 @@ import torch
 import stomax
 import stomax.grid
 import stomax.plugins
-from stomax_adapters import _upstream
+from stomax import compat
 import upstream_models
 from stomax_adapters import unigem as unigem_mod
 from test_adapter_edm_integration import batch, random_zt, rel, tame
@@ -36,7 +36,7 @@ def unigem():
     root = upstream_repo("unigem")
     model, nodes_dist, info = upstream_models.build_model(root, upstream_models.tiny_args("unigem"), flavour="unigem")
     yield root, model
-    _upstream.forget_checkout(root)  # EDM and UniGEM share top-level names (qm9, egnn, ...)
+    compat.forget_checkout(root)  # EDM and UniGEM share top-level names (qm9, egnn, ...)
 
 
 SAMPLERS = {

@@ -452,7 +452,7 @@ def test_a_second_bench_on_the_same_out_is_refused_while_one_runs(tmp_path):
 def test_bench_on_an_upstream_edm_model_dir(tmp_path):
     """``stomax bench --model edm:DIR`` on a tiny random-weight EDM saved in EDM's own layout."""
     from conftest import upstream_repo
-    from stomax_adapters import _upstream
+    from stomax import compat
     import upstream_models
 
     root = upstream_repo("edm")
@@ -467,7 +467,7 @@ def test_bench_on_an_upstream_edm_model_dir(tmp_path):
             "--no-data-row", "--out", str(out)])
         assert res.exit_code == 0, res.output + repr(res.exception)
     finally:
-        _upstream.forget_checkout(root)
+        compat.forget_checkout(root)
     rows = results(out)["rows"]
     assert [r["label"] for r in rows] == ["default", "stomax"] and all(r["n"] == 4 for r in rows)
     man = json.loads(next(out.glob("shards/*/s0_00000000_2.json")).read_text())

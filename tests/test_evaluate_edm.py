@@ -26,14 +26,14 @@ NOISE_LEVELS = (0.0, 0.01, 0.03, 0.1, 0.3)  # Angstrom, Gaussian on every coordi
 @pytest.fixture(scope="module")
 def edm():
     # import EDM's qm9/configs from *this* checkout even if another fork's were imported before
-    from stomax_adapters import _upstream
+    from stomax import compat
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        analyze, rdkit_functions, bond_analyze, datasets_config = _upstream.import_checkout(
+        analyze, rdkit_functions, bond_analyze, datasets_config = compat.import_checkout(
             EDM, ["qm9.analyze", "qm9.rdkit_functions", "qm9.bond_analyze", "configs.datasets_config"])
     yield analyze, rdkit_functions, bond_analyze, datasets_config.get_dataset_info
-    _upstream.forget_checkout(EDM)
+    compat.forget_checkout(EDM)
 
 
 def _edm_per_molecule(edm, P, T, mask, dataset_info):

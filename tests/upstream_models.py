@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from stomax_adapters._upstream import import_checkout, stand_ins
+from stomax.compat import import_checkout, stand_ins
 
 # ------------------------------------------------------------------ tiny random-weight models
 

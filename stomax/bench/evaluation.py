@@ -77,13 +77,9 @@ def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, proto
                              "protocol": protocol, "reference": reference_id,
                              "version": _version()})
     cache = store.shard_dir(refs[0].row_key) / "metrics.json"
-    if cache.exists():
-        try:
-            cached = json.loads(cache.read_text())
-            if cached.get("cache_key") == cache_key:
-                return cached["result"]
-        except (ValueError, KeyError):
-            pass
+    cached = _cached(cache, cache_key, "result")
+    if cached is not None:
+        return cached
     by_seed: dict[int, list[dict]] = {}
     for r in done:
         arrays, _ = store.load_shard(r, verify=False)
@@ -108,6 +104,15 @@ def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, proto
     return result
 
 
+def _cached(path, key: str, field: str):
+    """``path``'s ``field`` if it was written for ``key`` (a cache file), else None."""
+    try:
+        cached = json.loads(path.read_text())
+        return cached[field] if cached.get("cache_key") == key else None
+    except (OSError, ValueError, KeyError, AttributeError):
+        return None
+
+
 def _version() -> str:
     import stomax
 
@@ -121,13 +126,9 @@ def data_row(store: Store, dataset: str, n: int, *, protocol: str, seed: int = 0
         return None
     cache = store.root / "data_row.json"
     key = config_hash({"dataset": dataset, "n": n, "protocol": protocol, "seed": seed, "version": _version()})
-    if cache.exists():
-        try:
-            cached = json.loads(cache.read_text())
-            if cached.get("cache_key") == key:
-                return cached["row"]
-        except (ValueError, KeyError):
-            pass
+    cached = _cached(cache, key, "row")
+    if cached is not None:
+        return cached
     try:
         from ..data.qm9 import load_split
 

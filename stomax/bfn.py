@@ -1,6 +1,6 @@
-"""Shared pieces of the Bayesian-flow-network adapters (GeoBFN, UniGEM's BFN variant).
-
-No upstream code lives here, and nothing here imports an upstream checkout.
+"""Bayesian flow networks on the sampler family: what the BFN adapters (GeoBFN, UniGEM's BFN
+variant) share -- the schedule, grids, and the loop policies of a BFN chain (options
+:data:`BFN_OPTIONS`).  No upstream code lives here, and nothing here imports a checkout.
 
 The mapping of a continuous BFN onto the sampler family
 -------------------------------------------------------

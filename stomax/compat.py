@@ -146,7 +146,7 @@ def _scatter_reduce(reduce: str, with_arg: bool = False):
 def _module(name: str, **attrs) -> types.ModuleType:
     mod = types.ModuleType(name)
     mod.__spec__ = importlib.machinery.ModuleSpec(name, None)  # find_spec() must not fail on it
-    mod.__doc__ = "stomax import-only stand-in (see stomax_adapters._upstream.stand_ins)"
+    mod.__doc__ = "stomax import-only stand-in (see stomax_adapters.compat.stand_ins)"
     mod.__stomax_standin__ = True
     for k, v in attrs.items():
         setattr(mod, k, v)
