@@ -310,13 +310,6 @@ class EDMAdapter(Adapter):
     def node_counts(self, model: EDMModel, n: int, rng: str, seed: int, first: int) -> torch.Tensor:
         """Atom counts of molecules ``first .. first + n - 1``: per molecule from ``(seed, index)``,
         or (``rng="global"``) upstream's own ``nodes_dist.sample`` on the global RNG."""
-        if rng == "per_molecule":  # TEMP-OLD-COUNTS
-            from stomax.noise import molecule_seed
-            out = []
-            for i in range(first, first + n):
-                g = torch.Generator().manual_seed(molecule_seed(seed, i) ^ 0x5EED)
-                out.append(int(model.nodes_dist.n_nodes[torch.multinomial(model.nodes_dist.prob, 1, generator=g)]))
-            return torch.tensor(out)
         if rng == "per_molecule":
             d = model.nodes_dist
             return torch.from_numpy(draw_num_atoms(d.n_nodes.cpu().numpy(), d.prob.cpu().double().numpy(),

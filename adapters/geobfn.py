@@ -282,9 +282,8 @@ class GeoBFNAdapter(Adapter):
             raise AdapterError("geobfn sample_molecules needs the atom-count histogram of the "
                                "model's config (dataset.n_node_histogram)")
         hist = np.asarray(model.n_node_histogram, dtype=np.float64)
-        from stomax.noise import molecule_seed  # TEMP-OLD-COUNTS
-        counts = np.array([int(np.random.default_rng(molecule_seed(seed, first_index + i) % (2**63)).choice(len(hist), p=hist / hist.sum()))
-                  for i in range(n_samples)])
+        counts = draw_num_atoms(np.arange(len(hist)), hist / hist.sum(), seed,
+                                range(first_index, first_index + n_samples))
         atomic_nb = np.asarray(model.atomic_nb[model.remove_h:])
         anchors = torch.tensor([(2 * k - 1) / max(model.atomic_nb) - 1 for k in atomic_nb])
         out = {"positions": np.zeros((n_samples, max(counts, default=0), 3), dtype=np.float32)}
