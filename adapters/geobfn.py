@@ -36,6 +36,7 @@ import torch
 from stomax import loop
 from stomax.adapter import Adapter, LoadedModel, PatchPoint
 from stomax.errors import AdapterError
+from stomax.evaluate.tables import QM9_DECODER
 from stomax.noise import FlatNoise, draw_num_atoms
 
 from stomax import bfn
@@ -46,7 +47,6 @@ __all__ = ["GeoBFNAdapter", "ADAPTER", "geobfn_forward", "import_bfn_base", "bui
 MODULE = "core.model.bfn.bfn_base"
 MODULE_FILE = "core/model/bfn/bfn_base.py"
 CLASS = "bfn4MolEGNN"
-QM9_ATOM_DECODER = ("H", "C", "N", "O", "F")
 #: the state a patched forward runs on: coordinates (3 channels), then the scalar charge (1)
 WIDTHS = (3, 1)
 
@@ -258,7 +258,7 @@ class GeoBFNAdapter(Adapter):
         module.eval()
         describe = {"checkpoint": str(ckpt_path), "checkpoint_sha256": sha256_file(ckpt_path),
                     "upstream_commit": compat.git_commit(checkout), "dataset": ds.get("name", "qm9"),
-                    "atom_decoder": list(ds.get("atom_decoder", QM9_ATOM_DECODER)),
+                    "atom_decoder": list(ds.get("atom_decoder", QM9_DECODER)),
                     "sigma1_coord": bfn.as_float(module.sigma1_coord),
                     "sigma1_charges": bfn.as_float(module.sigma1_charges),
                     "native_sample_steps": int(module.sample_steps)}

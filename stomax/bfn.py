@@ -17,7 +17,7 @@ variance (``gamma_markov / sigma_t = rho_t / rho_s``, ``sigma_s^2 - gamma_markov
 rho_s^2``).  The network predicts ``x0_hat`` directly; the family step is taken in x0-form with
 ``eps_hat = (x_t - mu_t x0_hat) / sigma_t`` (and ``eps_hat = 0`` where ``sigma_t = 0``).
 
-The t = 0 traps (SPEC 5.3)
+The t = 0 traps
 --------------------------
 * At ``t = 0``: ``mu_t = sigma_t = 0``.  stomax never divides by ``mu_t`` (x0-form, the
   network's ``x0_hat`` is passed to the core) and takes ``eps_hat = 0`` there, the limit of
@@ -74,14 +74,16 @@ CLAMP = 10.0
 
 # ----------------------------------------------------------------------------- schedule
 
-def bfn_gamma(t: float, sigma1: float) -> float:
-    """``gamma(t) = 1 - sigma1^(2t)`` in float64 (0 at t = 0, ``1 - sigma1^2`` at t = 1)."""
+def bfn_mu(t: float, sigma1: float) -> float:
+    """``mu_t``: the BFN paper's ``gamma(t) = 1 - sigma1^(2t)`` in float64 (0 at t = 0,
+    ``1 - sigma1^2`` at t = 1); named ``mu`` here because ``gamma`` is the family's mean
+    coefficient."""
     return -math.expm1(2.0 * float(t) * math.log(float(sigma1)))
 
 
 def bfn_schedule(t: float, sigma1: float) -> tuple[float, float]:
     """``(mu_t, sigma_t) = (gamma, sqrt(gamma (1 - gamma)))`` of a continuous BFN variable."""
-    g = bfn_gamma(t, sigma1)
+    g = bfn_mu(t, sigma1)
     one_minus_g = math.exp(2.0 * float(t) * math.log(float(sigma1)))  # exact, not 1 - g
     return g, math.sqrt(max(g * one_minus_g, 0.0))
 

@@ -117,6 +117,7 @@ def read_state(root: Path) -> PatchState | None:
 def patch(repo: str, path, sampler: str, params: dict[str, Any] | None = None) -> PatchState:
     """Patch the checkout at ``path`` so its scripts sample with ``sampler``."""
     adapter = get_adapter(repo)
+    config = make_config(repo, sampler, params or {})  # bad names / values: before anything else
     root = adapter.verify_checkout(Path(path))
     existing = read_state(root)
     if existing is not None:
@@ -127,7 +128,6 @@ def patch(repo: str, path, sampler: str, params: dict[str, Any] | None = None) -
     if BEGIN.encode() in original:
         raise PatchError(f"{target} already holds a stomax patch block but {root / STATE_DIR} is missing; "
                          f"restore the file with `git checkout -- {adapter.module_file}`")
-    config = make_config(repo, sampler, params or {})
     new = patched_source(original)
     state = PatchState(root, config, adapter.module_file, _sha256(original), _sha256(new))
     state.backup.parent.mkdir(parents=True, exist_ok=True)

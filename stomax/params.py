@@ -1,14 +1,18 @@
 """``--param K=V`` parsing shared by the command-line tools."""
 from __future__ import annotations
 
+import math
 from typing import Any, Iterable
 
 from .errors import SamplerValueError
 
 
 def parse_value(text: str) -> Any:
-    """``"1"`` -> 1, ``"0.5"`` -> 0.5, ``"true"`` -> True, ``"none"`` -> None, else the string."""
-    low = text.strip().lower()
+    """``"1"`` -> 1, ``"0.5"`` -> 0.5, ``"true"`` / ``"yes"`` / ``"on"`` -> True (``false`` / ``no``
+    / ``off`` -> False), ``"none"`` -> None, else the stripped string.  A number that is not
+    finite (``nan``, ``inf``) is refused: no parameter takes one."""
+    t = text.strip()
+    low = t.lower()
     if low in ("true", "yes", "on"):
         return True
     if low in ("false", "no", "off"):
@@ -17,10 +21,13 @@ def parse_value(text: str) -> Any:
         return None
     for conv in (int, float):
         try:
-            return conv(text)
+            v = conv(t)
         except ValueError:
-            pass
-    return text.strip()
+            continue
+        if isinstance(v, float) and not math.isfinite(v):
+            raise SamplerValueError(f"parameter value {text!r} is not a finite number")
+        return v
+    return t
 
 
 def parse_params(items: Iterable[str]) -> dict[str, Any]:

@@ -69,7 +69,7 @@ def _tensor_arg(name: str, value):
 class Sampler:
     """One member of the family: a mean rule (gamma), a variance rule and a temperature.
 
-    :meth:`step` is the plain update on tensors (SPEC 3); :meth:`step_output` the same with the
+    :meth:`step` is the plain update on tensors; :meth:`step_output` the same with the
     typed :class:`StepOutput` the ``step`` hook returns.  Masks, projections and noise are the
     loop's (:mod:`stomax.loop`).
     """

@@ -119,7 +119,7 @@ def _version() -> str:
     return stomax.__version__
 
 
-def data_row(store: Store, dataset: str, n: int, *, protocol: str, seed: int = 0) -> dict | None:
+def training_sample_row(store: Store, dataset: str, n: int, *, protocol: str, seed: int = 0) -> dict | None:
     """The paper's "Data" row: the same metrics on ``n`` random training molecules (QM9 only;
     None when the dataset is not available here).  Cached in ``OUT/data_row.json``."""
     if dataset != "qm9":

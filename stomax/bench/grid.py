@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any, Iterable, Sequence
 
 from ..errors import SamplerValueError
+from ..params import parse_value
 
 #: groups of parameters that are alternative axes of one sampler (joined, not multiplied)
 EXCLUSIVE_AXES: tuple[tuple[str, ...], ...] = (("p_prime", "p_double_prime"),)
@@ -58,29 +59,6 @@ def config_hash(obj: Any, n: int = 16) -> str:
 
 
 # --------------------------------------------------------------------------- parsing
-
-def parse_value(text: str) -> Any:
-    """``"0.5"`` -> 0.5, ``"3"`` -> 3, ``"true"`` -> True, ``"none"`` -> None, else the string."""
-    t = text.strip()
-    low = t.lower()
-    if low in ("true", "yes"):
-        return True
-    if low in ("false", "no"):
-        return False
-    if low in ("none", "null"):
-        return None
-    try:
-        return int(t)
-    except ValueError:
-        pass
-    try:
-        v = float(t)
-    except ValueError:
-        return t
-    if not math.isfinite(v):
-        raise BenchConfigError(f"parameter value {text!r} is not finite")
-    return v
-
 
 def split_top(text: str, sep: str = ",") -> list[str]:
     """Split on ``sep`` outside parentheses: ``"a,interp(p_prime=0.5,var=sde)"`` -> 2 parts."""

@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from ..errors import StomaxError
-from .evaluation import data_row as evaluation_data_row
+from .evaluation import training_sample_row
 from .evaluation import evaluate_cell
 from .executors import EXECUTORS, check_ray_address, import_ray, run_local, run_ray
 from .grid import BenchConfigError, expand, parse_param, parse_samplers, parse_seeds, parse_steps
@@ -184,7 +184,7 @@ def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = Fal
     title = header(plan, rows, protocol)
     figures = draw_interpolation(rows, store.root, title=plan.dataset.upper())
     n_data = max(plan.n_samples * len(plan.seeds), DATA_ROW_MOLECULES)
-    data = evaluation_data_row(store, plan.dataset, n_data, protocol=protocol) if data_row else None
+    data = training_sample_row(store, plan.dataset, n_data, protocol=protocol) if data_row else None
     rep = write_reports(store, plan, rows, run_hash=run_hash, protocol=protocol, figures=figures,
                         data=data)
     echo(rep["markdown"])

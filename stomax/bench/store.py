@@ -4,7 +4,7 @@ moment leaves only complete shards behind.
 Layout::
 
     OUT/bench.json                          run configuration and its hash (refuses a changed one)
-    OUT/shards/<row key>/s<seed>_<first>_<count>.npz     samples (SPEC 3 molecule arrays)
+    OUT/shards/<row key>/s<seed>_<first>_<count>.npz     samples (molecule arrays)
     OUT/shards/<row key>/s<seed>_<first>_<count>.json    manifest, written last
     OUT/results.{json,md,csv}, OUT/*.png     reports (re-rendered by ``stomax bench report``)
 
@@ -52,7 +52,7 @@ def utcnow() -> str:
 
 
 def write_molecules_npz(path: Path, arrays: dict) -> None:
-    """Molecule arrays file (SPEC 3) written atomically: through the evaluator's
+    """Molecule arrays file written atomically: through the evaluator's
     ``stomax.evaluate.io.write_npz`` when it is installed, else numpy directly (same keys)."""
     pos = np.asarray(arrays["positions"], dtype=np.float32)
     types = np.asarray(arrays["atom_types"], dtype=np.int64)

@@ -75,7 +75,7 @@ def load_plugins(plugins) -> None:
 
 
 def check_arrays(out: Any, count: int, adapter_name: str) -> dict:
-    """The adapter's output, checked against the bench contract (SPEC 3 molecule arrays)."""
+    """The adapter's output, checked against the bench contract (molecule arrays)."""
     if not isinstance(out, dict):
         raise BenchStoreError(f"adapter {adapter_name!r}: sample_molecules returned "
                               f"{type(out).__name__}, expected a dict of arrays")

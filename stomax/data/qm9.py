@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 
+from ..evaluate.tables import QM9_DECODER
 from .._io import atomic_path, clean_temporaries, sha256_file, write_bytes_atomic, write_text_atomic
 
 __all__ = [
@@ -34,7 +35,7 @@ __all__ = [
 SPLITS = ("train", "valid", "test")
 SPLIT_SIZES = {"train": 100_000, "valid": 17_748, "test": 13_083}
 N_MOLECULES = 130_831
-ATOM_DECODER = ("H", "C", "N", "O", "F")
+ATOM_DECODER = QM9_DECODER  # the evaluator's table is the one definition
 ATOMIC_NUMBERS = {"H": 1, "C": 6, "N": 7, "O": 8, "F": 9}
 CHARGE_TO_TYPE = {1: 0, 6: 1, 7: 2, 8: 3, 9: 4}
 MAX_ATOMS = 29
@@ -407,7 +408,7 @@ def write_edm_layout(out_dir, splits=SPLITS, smiles: bool = True, force: bool = 
 
 
 def write_arrays(out_dir, splits=SPLITS, force: bool = False) -> dict:
-    """Write ``OUT/qm9_<split>.npz`` molecule arrays files (SPEC 3 format,
+    """Write ``OUT/qm9_<split>.npz`` molecule arrays files (molecule arrays files,
     readable by ``stomax eval``) with ``positions, atom_types, node_mask,
     charges, num_atoms, index``."""
     out = pathlib.Path(out_dir)

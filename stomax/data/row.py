@@ -7,7 +7,7 @@ import math
 import time
 
 # EDM's released code on the exact split, percent.  Train and test: the
-# project's split note (test re-measured here); valid: measured here with
+# QM9 split facts (test re-measured here); valid: measured here with
 # EDM's analyze_stability_for_molecules on the same arrays (atm 0.993530,
 # mol 0.952220, validity 0.976899, uniqueness 0.999942).
 EDM_CODE = {

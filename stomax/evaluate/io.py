@@ -1,4 +1,4 @@
-"""Molecule files: the molecule arrays ``.npz`` of SPEC 3, XYZ and SDF.
+"""Molecule files: the molecule arrays ``.npz`` (README, "Evaluating molecules"), XYZ and SDF.
 
 ``read_molecules(path, dataset=...)`` returns a dict of padded arrays
 (``positions`` (M,N,3), ``atom_types`` (M,N) indices into the dataset's atom
@@ -243,7 +243,7 @@ def check_input_file(path) -> None:
 
 
 def write_npz(path, positions, atom_types, node_mask, charges=None) -> None:
-    """Write the molecule arrays file of SPEC 3 (validated first).
+    """Write a molecule arrays file (validated first).
 
     atom_types may be (M,N) indices or an (M,N,K) one-hot (stored as
     ``one_hot``)."""
