@@ -85,6 +85,9 @@ class EDMAdapter(Adapter):
     options = {
         "n_steps": "number of reverse steps K on the model's 1/T lattice (default T; K dividing T "
                    "gives the exact strided grid)",
+        "bucket": "sample() runs the molecules of each atom count at their own size instead of padded "
+                  "to the largest: true, false, or auto (default: true with rng='per_molecule', where "
+                  "it changes nothing but round-off; false with rng='global', whose stream it would change)",
     }
     #: a method only the UniGEM fork has (same module and class name as EDM); False: not the fork
     fork_marker = "sample_bfn"
@@ -95,6 +98,8 @@ class EDMAdapter(Adapter):
         n = options.get("n_steps")
         if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
             raise SamplerValueError(f"option n_steps must be a whole number of steps >= 1, got {n!r}")
+        if options.get("bucket", "auto") not in (True, False, "auto"):
+            raise SamplerValueError(f"option bucket must be true, false or auto, got {options['bucket']!r}")
         return options
 
     # ------------------------------------------------------------------ recognising
@@ -211,25 +216,40 @@ class EDMAdapter(Adapter):
 
         return sample_combined_position_feature_noise
 
-    def _build_sample(self, native, active):
+    def _sample_block(self, native, model, ap, indices, n_samples, n_nodes, node_mask, args, kwargs):
+        """Upstream's own ``sample`` on one block of molecules (global indices ``indices``),
+        with per-molecule noise for ``rng="per_molecule"``."""
+        override = None
+        if ap.rng == "per_molecule":
+            override = self._per_molecule_noise(model, PerMoleculeNoise(ap.seed, indices))
+        had_override = "sample_combined_position_feature_noise" in vars(model)
+        try:
+            if override is not None:
+                model.sample_combined_position_feature_noise = override
+            return native(model, n_samples, n_nodes, node_mask, *args, **kwargs)
+        finally:
+            if override is not None and not had_override:
+                del model.sample_combined_position_feature_noise
+
+    def _build_sample(self, native, active, bucketing: bool = True):
         adapter = self
 
         def sample(self, n_samples, n_nodes, node_mask, *args, **kwargs):
             ap = active()
-            override = None
-            if ap.rng == "per_molecule":
-                first = ap.molecules_seen
-                source = PerMoleculeNoise(ap.seed, range(first, first + int(n_samples)))
-                override = adapter._per_molecule_noise(self, source)
-            had_override = "sample_combined_position_feature_noise" in vars(self)
-            try:
-                if override is not None:
-                    self.sample_combined_position_feature_noise = override
-                out = native(self, n_samples, n_nodes, node_mask, *args, **kwargs)
-            finally:
-                if override is not None and not had_override:
-                    del self.sample_combined_position_feature_noise
-            ap.molecules_seen += int(n_samples)
+            first, n_samples = ap.molecules_seen, int(n_samples)
+            plan = buckets(node_mask, bucketing and _bucket_option(ap, args, kwargs))
+            if plan is None:
+                out = adapter._sample_block(native, self, ap, range(first, first + n_samples), n_samples,
+                                            n_nodes, node_mask, args, kwargs)
+            else:
+                parts = []
+                for rows, size in plan:
+                    sub_args, sub_kwargs = _sub_batch(args, kwargs, rows, size, int(n_nodes))
+                    parts.append(adapter._sample_block(
+                        native, self, ap, [first + r for r in rows.tolist()], len(rows), size,
+                        node_mask[rows, :size], sub_args, sub_kwargs))
+                out = unbucket(parts, plan, n_samples, int(n_nodes))
+            ap.molecules_seen += n_samples
             if os.environ.get("STOMAX_VERBOSE"):
                 n_steps = ap.options.get("n_steps")
                 grid = f" on a {n_steps}-step lattice grid" if n_steps and int(n_steps) != int(self.T) else ""
@@ -248,7 +268,8 @@ class EDMAdapter(Adapter):
         points = [PatchPoint(target, "sample_p_zs_given_zt", self._build_step),
                   PatchPoint(target, "sample", self._build_sample)]
         if hasattr(cls, "sample_chain"):
-            points.append(PatchPoint(target, "sample_chain", self._build_sample))
+            points.append(PatchPoint(target, "sample_chain",  # frames of one padded chain: never bucketed
+                                     lambda native, active: self._build_sample(native, active, bucketing=False)))
         return points
 
     # ------------------------------------------------------------------- benchmarking
@@ -353,6 +374,69 @@ class EDMAdapter(Adapter):
         if charges:
             result["charges"] = np.concatenate(charges)
         return result
+
+
+# ------------------------------------------------------------------------------ buckets
+
+def _bucket_option(ap, args, kwargs) -> bool:
+    fix_noise = kwargs.get("fix_noise", args[2] if len(args) > 2 else False)
+    choice = ap.options.get("bucket", "auto")
+    if fix_noise:  # one noise draw broadcast over the batch: keep the batch whole
+        return False
+    return ap.rng == "per_molecule" if choice == "auto" else bool(choice)
+
+
+def buckets(node_mask: torch.Tensor, enabled: bool = True):
+    """``[(rows, n_atoms), ...]``: the molecules of a padded batch grouped by atom count (real
+    atoms first in every row, as upstream builds its masks), or None when there is nothing to
+    gain (bucketing off, or every molecule already fills the padded size) or the masks are not
+    prefix masks."""
+    if not enabled:
+        return None
+    m = node_mask.reshape(node_mask.shape[0], -1) > 0.5
+    counts = m.sum(dim=1)
+    N = m.shape[1]
+    if bool((counts == N).all()) or not torch.equal(m, torch.arange(N, device=m.device) < counts[:, None]):
+        return None
+    return [(torch.nonzero(counts == n).flatten().cpu(), int(n)) for n in torch.unique(counts).tolist() if n > 0] \
+        if bool((counts > 0).all()) else None
+
+
+def _sub_batch(args, kwargs, rows, n, N):
+    """The other ``sample`` arguments for a bucket: ``edge_mask`` (B N N, 1) and ``context``
+    (B, N, c) cut to the bucket's rows and size."""
+    def cut(i, v):
+        if i == 0 and isinstance(v, torch.Tensor):  # edge_mask
+            return v.reshape(-1, N, N, *v.shape[1:])[rows][:, :n, :n].reshape(-1, *v.shape[1:])
+        if i == 1 and isinstance(v, torch.Tensor) and v.dim() >= 2 and v.shape[1] == N:  # context
+            return v[rows, :n]
+        return v
+    names = ("edge_mask", "context")
+    args = tuple(cut(i, v) for i, v in enumerate(args))
+    kwargs = {k: cut(names.index(k), v) if k in names else v for k, v in kwargs.items()}
+    return args, kwargs
+
+
+def unbucket(parts, plan, B: int, N: int):
+    """Join the buckets' outputs into what one padded call returns: per-atom tensors (bucket,
+    n, ...) padded with zeros to (B, N, ...) in the original row order, per-molecule tensors
+    (bucket, ...) in row order; tuples, lists and dicts member by member."""
+    first = parts[0]
+    if isinstance(first, torch.Tensor):
+        if first.dim() >= 2 and all(p.shape[1] == n for p, (_, n) in zip(parts, plan)):
+            out = first.new_zeros((B, N, *first.shape[2:]))
+            for p, (rows, n) in zip(parts, plan):
+                out[rows.to(out.device), :n] = p
+            return out
+        out = first.new_zeros((B, *first.shape[1:]))
+        for p, (rows, _) in zip(parts, plan):
+            out[rows.to(out.device)] = p
+        return out
+    if isinstance(first, dict):
+        return {k: unbucket([p[k] for p in parts], plan, B, N) for k in first}
+    if isinstance(first, (tuple, list)):
+        return type(first)(unbucket([p[i] for p in parts], plan, B, N) for i in range(len(first)))
+    return first
 
 
 ADAPTER = EDMAdapter()
