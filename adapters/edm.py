@@ -339,7 +339,9 @@ class EDMAdapter(Adapter):
 
     def sample_molecules(self, model, n_samples: int, sampler, *, n_steps: int | None = None,
                          seed: int = 0, first_index: int = 0, batch_size: int = 100,
-                         progress=None, rng: str = "per_molecule") -> dict:
+                         progress=None, rng: str = "per_molecule", bucket="auto") -> dict:
+        """See :meth:`Adapter.sample_molecules`; ``bucket`` is the adapter option (each atom
+        count at its own size; ``auto``: with per-molecule noise)."""
         import stomax
 
         model = self.loaded(model)
@@ -349,7 +351,7 @@ class EDMAdapter(Adapter):
         if rng == "global":
             torch.manual_seed(seed)
         pos, types, masks, charges = [], [], [], []
-        options = {"n_steps": n_steps} if n_steps is not None else {}
+        options = {"bucket": bucket, **({"n_steps": n_steps} if n_steps is not None else {})}
         done = 0
         with stomax.use(model.module, sampler, rng=rng, seed=seed, options=options) as active:
             active.molecules_seen = first_index

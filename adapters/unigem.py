@@ -123,6 +123,7 @@ class UniGEMAdapter(EDMAdapter):
     def sample_molecules(self, model, n_samples, sampler, **kwargs):
         model = self.loaded(model)
         if getattr(model.args, "bfn_schedule", False):
+            kwargs.pop("bucket", None)  # BFN batches are sparse: nothing padded to bucket
             return unigem_bfn.sample_molecules(self, model, n_samples, sampler, **kwargs)
         return super().sample_molecules(model, n_samples, sampler, **kwargs)
 

@@ -174,6 +174,7 @@ def test_rerun_reuses_every_shard_and_gives_the_same_numbers(tmp_path):
     (["--n-samples", 21], "n_samples"),
     (["--seeds", "0,1"], "seeds"),
     (["--shard-size", 5], "shard_size"),
+    (["--batch-size", 3], "batch_size"),
     (["--samplers", "default,ddim"], "cells"),
 ])
 def test_changed_configuration_in_existing_out_is_refused(tmp_path, change, what):

@@ -262,3 +262,21 @@ def test_learning_curve_rows_from_a_bench_run(tmp_path):
     assert [r["sampler"] for r in back] == ["default", "stomax"] and back[0]["n_molecules"] == 3.0
     assert list(csv.reader(open(curve)))[0][0] == "step"
     assert plot_curve(tmp_path / "c.png", curve).exists()
+
+
+def test_what_batching_changes_and_what_it_does_not():
+    """The README's determinism statement on the shipped model: a batch of another size gives
+    every molecule the same draws (atom count, noise), so the same atom counts; positions move
+    only by float round-off grown over the chain (here 30 steps)."""
+    from stomax.embedded.loader import load_embedded
+
+    model = load_embedded()
+    a = sample(model, 8, "stomax", n_steps=30, seed=4, batch_size=1)
+    b = sample(model, 8, "stomax", n_steps=30, seed=4, batch_size=8)
+    c = sample(model, 8, "stomax", n_steps=30, seed=4, batch_size=8)
+    assert np.array_equal(a["num_atoms"], b["num_atoms"]) and np.array_equal(a["node_mask"], b["node_mask"])
+    for k in b:  # the same batching: bit for bit
+        assert np.array_equal(b[k], c[k])
+    d = float(np.abs(a["positions"] - b["positions"]).max())
+    print(f"\nembedded, 30 steps: batch 1 vs 8 max |position diff| {d:.2e} A")
+    assert d < 1e-3

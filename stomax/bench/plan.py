@@ -4,9 +4,10 @@ and the list of shards (tasks) it needs.
 Shard boundaries are global molecule indices: shard ``k`` of a (cell, seed) holds molecules
 ``[k * shard_size, min((k + 1) * shard_size, n_samples))``.  Adapters draw every molecule's
 noise from ``(seed, global index)``, so neither the shard size, the batch size, nor the number
-of workers changes a molecule.  The configuration hash covers exactly what changes samples or
-their layout on disk (model + checkpoint, cells, seeds, n_samples, shard size, dataset), not how
-they are computed (batch size, executor, device).
+of workers changes which numbers a molecule draws.  Shard and batch size decide which molecules
+share a network call, and a different batch changes positions by float round-off that a long
+chain amplifies, so both are part of the configuration hash (with the model + checkpoint, cells,
+seeds, n_samples and dataset); the executor, the number of workers and the device are not.
 """
 from __future__ import annotations
 
@@ -98,6 +99,9 @@ class BenchPlan:
     n_samples: int
     dataset: str = "qm9"
     shard_size: int = DEFAULT_SHARD_SIZE
+    #: molecules per network call: which molecules share a batch, so part of the configuration
+    #: (a batch of another size changes positions by round-off, which a long chain amplifies)
+    batch_size: int = 100
     #: adapter.describe_model(model) of each model, by model label
     model_infos: dict = field(default_factory=dict)
     #: the configuration and row keys as recorded in an existing bench.json (reports reuse them)
@@ -132,6 +136,7 @@ class BenchPlan:
             "seeds": list(self.seeds),
             "n_samples": int(self.n_samples),
             "shard_size": int(self.shard_size),
+            "batch_size": int(self.batch_size),
             "dataset": self.dataset,
         })
 
@@ -177,7 +182,7 @@ def plan_from_record(record: dict) -> BenchPlan:
             cells.append(Cell(r["sampler"], r.get("params") or {}, r.get("steps"), stored_key=r["cell_key"]))
     plan = BenchPlan(models=models, cells=cells, seeds=[int(s) for s in conf["seeds"]],
                      n_samples=int(conf["n_samples"]), dataset=conf.get("dataset", "qm9"),
-                     shard_size=int(conf["shard_size"]),
+                     shard_size=int(conf["shard_size"]), batch_size=int(conf.get("batch_size", 100)),
                      model_infos={m["label"]: m.get("info") or {} for m in conf["models"]},
                      recorded_config=conf,
                      recorded_keys={(r["model"], r["cell_key"]): r["key"] for r in record["rows"]})

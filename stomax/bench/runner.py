@@ -112,7 +112,7 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
     if shard_size is None:
         shard_size = int(existing["config"]["shard_size"]) if existing else DEFAULT_SHARD_SIZE
     plan = BenchPlan(models=specs, cells=cells, seeds=seed_list, n_samples=int(n_samples),
-                     dataset=dataset, shard_size=int(shard_size), model_infos=infos)
+                     dataset=dataset, shard_size=int(shard_size), batch_size=int(batch_size), model_infos=infos)
     run_hash = plan.run_hash()
     if out_dir is None:
         out_dir = Path("stomax-bench") / f"{'+'.join(dict.fromkeys(m.adapter for m in specs))}-{run_hash[:10]}"
