@@ -36,18 +36,23 @@ def worker(a) -> dict:
     adapter = get_adapter(a.repo)
     with tempfile.TemporaryDirectory() as tmp:
         save_model_dir(model, args, Path(tmp) / "m")
-        loaded = adapter.load_model(Path(tmp) / "m", checkout=a.checkout)
+        loaded = adapter.load_model(Path(tmp) / "m", checkout=a.checkout, device=a.device)
     sampler = stomax.sampler("default")
     times = {}
     with torch.no_grad():
         for k in (1, 2):
+            if a.device == "cuda":
+                torch.cuda.synchronize()
             t0 = time.perf_counter()
             out = adapter.sample_molecules(loaded, a.molecules, sampler, n_steps=k, seed=0, batch_size=a.molecules,
                                            bucket=a.mode == "bucketed")
+            if a.device == "cuda":
+                torch.cuda.synchronize()
             times[k] = time.perf_counter() - t0
     counts = out["node_mask"].sum(1)
     return {"per_step_s": times[2] - times[1], "one_step_run_s": times[1],
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "peak_rss_mb": (torch.cuda.max_memory_allocated() / 2**20 if a.device == "cuda"
+                            else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
             "padded_to": int(out["node_mask"].shape[1]), "mean_atoms": float(counts.mean()),
             "distinct_sizes": int(len(set(counts.tolist())))}
 
@@ -61,6 +66,7 @@ def main():
     p.add_argument("--nf", type=int, default=256)
     p.add_argument("--layers", type=int, default=9)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--device", default="cpu", help="cpu or cuda (peak memory: RSS on cpu, allocated on cuda)")
     p.add_argument("--datasets", default="qm9,geom")
     p.add_argument("--worker", nargs=2, metavar=("DATASET", "MODE"), help=argparse.SUPPRESS)
     a = p.parse_args()
@@ -71,13 +77,13 @@ def main():
         print("RESULT " + json.dumps(worker(a)))
         return
     print(f"stomax bucketing benchmark: {a.repo} network nf={a.nf} x {a.layers} layers, random weights, "
-          f"{a.threads} torch thread(s); per step = time(2 steps) - time(1 step)")
+          f"{a.device}, {a.threads} torch thread(s); per step = time(2 steps) - time(1 step)")
     for dataset in a.datasets.split(","):
         res = {}
         for mode in ("padded", "bucketed"):
             cmd = [sys.executable, __file__, "--checkout", a.checkout, "--repo", a.repo, "--molecules",
                    str(a.molecules), "--geom-molecules", str(a.geom_molecules), "--nf", str(a.nf), "--layers",
-                   str(a.layers), "--threads", str(a.threads), "--worker", dataset, mode]
+                   str(a.layers), "--threads", str(a.threads), "--device", a.device, "--worker", dataset, mode]
             run = subprocess.run(cmd, capture_output=True, text=True)
             line = next((ln for ln in run.stdout.splitlines() if ln.startswith("RESULT ")), None)
             if line is None:
@@ -89,7 +95,7 @@ def main():
               f"{pd['distinct_sizes']} distinct sizes")
         print(f"  padded    {pd['per_step_s']:8.2f} s/step   peak RSS {pd['peak_rss_mb']:8.0f} MB")
         print(f"  bucketed  {bk['per_step_s']:8.2f} s/step   peak RSS {bk['peak_rss_mb']:8.0f} MB")
-        print(f"  speed-up  {pd['per_step_s'] / bk['per_step_s']:8.2f}x          memory "
+        print(f"  speed-up  {pd['per_step_s'] / bk['per_step_s']:8.2f}x          peak memory "
               f"{pd['peak_rss_mb'] / bk['peak_rss_mb']:.2f}x less")
 
 
