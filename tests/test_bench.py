@@ -246,7 +246,9 @@ def test_report_on_unfinished_run_marks_partial_rows(tmp_path):
     res = CliRunner().invoke(bench_command, ["report", "--out", str(out), "--no-progress", "--no-data-row"])
     assert res.exit_code == 0, res.output
     rows = {r["row_key"]: r for r in results(out)["rows"]}
-    partial = rows[victims[0].parent.name]
+    folder = victims[0].parent.name  # <row name>-<row key>
+    assert folder.startswith(("default-", "stomax-"))
+    partial = rows[folder.rsplit("-", 1)[1]]
     assert not partial["complete"] and partial["n"] == 15 and "15/20*" in res.output
     assert "incomplete" in res.output
 

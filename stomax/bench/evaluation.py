@@ -13,30 +13,12 @@ from typing import Sequence
 import numpy as np
 
 from .grid import config_hash
+from ..evaluate.io import concat_arrays as merge_arrays  # noqa: F401 - the bench's name for it
 from .store import BenchStoreError, ShardRef, Store, sha256_file, write_json_atomic
 
 METRIC_KEYS = ("atom_stability", "mol_stability", "validity", "uniqueness", "valid_and_unique",
                "novelty", "n_molecules", "n_atoms", "dataset", "protocol", "stomax_version")
 RATE_KEYS = ("atom_stability", "mol_stability", "validity", "uniqueness", "valid_and_unique", "novelty")
-
-
-def merge_arrays(parts: Sequence[dict]) -> dict:
-    """Concatenate molecule arrays of different padded widths N (pads with masked zeros)."""
-    if not parts:
-        return {"positions": np.zeros((0, 1, 3), np.float32), "atom_types": np.zeros((0, 1), np.int64),
-                "node_mask": np.zeros((0, 1), bool)}
-    N = max(p["positions"].shape[1] for p in parts)
-    out = {}
-    for key, fill in (("positions", 0.0), ("atom_types", 0), ("node_mask", False), ("charges", 0)):
-        if key == "charges" and not all("charges" in p for p in parts):
-            continue
-        arrs = []
-        for p in parts:
-            a = np.asarray(p[key])
-            pad = [(0, 0), (0, N - a.shape[1])] + [(0, 0)] * (a.ndim - 2)
-            arrs.append(np.pad(a, pad, constant_values=fill) if N != a.shape[1] else a)
-        out[key] = np.concatenate(arrs, axis=0)
-    return out
 
 
 def score(arrays: dict, *, dataset: str, protocol: str, reference_smiles=None) -> dict:

@@ -4,9 +4,15 @@ moment leaves only complete shards behind.
 Layout::
 
     OUT/bench.json                          run configuration and its hash (refuses a changed one)
-    OUT/shards/<row key>/s<seed>_<first>_<count>.npz     samples (SPEC 3 molecule arrays)
-    OUT/shards/<row key>/s<seed>_<first>_<count>.json    manifest, written last
+    OUT/shards/<row name>-<row key>/s<seed>_<first>_<count>.npz   samples (SPEC 3 molecule arrays)
+    OUT/shards/<row name>-<row key>/s<seed>_<first>_<count>.json  manifest, written last
     OUT/results.{json,md,csv}, OUT/*.png     reports (re-rendered by ``stomax bench report``)
+    OUT/molecules/<row name>.{sdf,png}       the molecules of each row (``--molecules``)
+    OUT/bench.log                            what the upstream code printed while loading
+
+``<row name>`` is the row's label made file-safe (``stomax_var=unigem``), with the model and the
+step count in front when the run has several; ``<row key>`` is the hash that identifies the row.
+Runs written before row names existed (``shards/<row key>/``) resume in their old folders.
 
 Every file is written to a temporary name in the same directory, flushed, fsynced and moved
 into place with :func:`os.replace`; the manifest is written after its samples and records their
@@ -19,6 +25,7 @@ import datetime as _dt
 import hashlib
 import json
 import os
+import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +44,26 @@ ARRAY_KEYS = ("positions", "atom_types", "node_mask", "charges")
 
 class BenchStoreError(StomaxError, RuntimeError):
     """The output directory holds another configuration, or a shard on disk is corrupt."""
+
+
+def safe_name(text: str, limit: int = 80) -> str:
+    """A file-name-safe form of a row label: ``stomax(var=unigem)`` -> ``stomax_var=unigem``."""
+    out = re.sub(r"[^A-Za-z0-9.=+-]+", "_", str(text)).strip("_.")
+    return (out or "row")[:limit]
+
+
+def row_names(rows: list[dict]) -> dict[str, str]:
+    """{row key: file-safe row name} for the rows of a ``bench.json`` record: the label, with the
+    model label / step count in front when the run has several models / step counts."""
+    many_models = len({r.get("model") for r in rows}) > 1
+    many_steps = len({r.get("steps") for r in rows}) > 1
+    out = {}
+    for r in rows:
+        parts = ([str(r.get("model"))] if many_models else []) \
+            + ([("native" if r.get("steps") is None else str(r.get("steps"))) + "steps"] if many_steps else []) \
+            + [str(r.get("label") or r.get("sampler") or "row")]
+        out[r["key"]] = safe_name("_".join(parts))
+    return out
 
 
 def utcnow() -> str:
@@ -141,6 +168,7 @@ class Store:
 
     def __init__(self, root: Path | str):
         self.root = Path(root).expanduser()
+        self._names: dict[str, str] | None = None
 
     # ------------------------------------------------------------ run config
     @property
@@ -176,7 +204,17 @@ class Store:
         record = {"format": FORMAT, "run_hash": run_hash, "created": utcnow(), **run}
         self.root.mkdir(parents=True, exist_ok=True)
         write_json_atomic(self.run_file, record)
+        self._names = None
         return record
+
+    def row_name(self, row_key: str) -> str | None:
+        """The file-safe name of a row of the recorded run (None when it has no record)."""
+        if self._names is None:
+            record = self.read_run()
+            if record is None:
+                return None
+            self._names = row_names(record.get("rows") or [])
+        return self._names.get(row_key)
 
     # ------------------------------------------------------------ exclusive use
     @contextlib.contextmanager
@@ -210,7 +248,13 @@ class Store:
 
     # ------------------------------------------------------------ shards
     def shard_dir(self, row_key: str) -> Path:
-        return self.root / SHARD_DIR / row_key
+        """``shards/<row name>-<row key>``; a folder of an older run named by the key alone is
+        used as it is, so that run resumes."""
+        legacy = self.root / SHARD_DIR / row_key
+        name = self.row_name(row_key)
+        if name is None or legacy.is_dir():
+            return legacy
+        return self.root / SHARD_DIR / f"{name}-{row_key}"
 
     def paths(self, ref: ShardRef) -> tuple[Path, Path]:
         d = self.shard_dir(ref.row_key)

@@ -36,18 +36,15 @@ def _sanitize_smiles(mol):
 
 
 def _revisited_stable_atoms(mol, symbols, bonds, formal_charges):
-    """Charge- and aromatic-aware atom stability (opt-in "revisited" protocol).
+    """Per-atom stability (list of bool) under the opt-in "revisited" protocol (:mod:`.revisited`).
 
-    Bond orders are the EDM ones; a ring bond whose length lies in the
-    aromatic band counts 1 and the atom may receive at most one extra pi bond
-    from its aromatic bonds (a Kekule structure), i.e. valence in
-    {v + a, v + a + 1} where v sums the other bonds and a counts aromatic ones.
-    Allowed valences depend on the formal charge.
+    Bond orders are the EDM ones; a ring bond whose length lies in the aromatic band counts as
+    aromatic, and each atom's (aromatic bonds, other valence) must be in the revisited table
+    for its element and formal charge.
     """
     from rdkit import Chem
-    from .tables import ALLOWED_VALENCE_CHARGED
+    from .revisited import stable_atoms
 
-    n = len(symbols)
     try:
         m2 = Chem.Mol(mol)
         m2.UpdatePropertyCache(strict=False)
@@ -56,27 +53,13 @@ def _revisited_stable_atoms(mol, symbols, bonds, formal_charges):
         in_ring = [ri.NumBondRings(k) > 0 for k in range(len(bonds))]
     except Exception:
         in_ring = [False] * len(bonds)
-    v = [0] * n
-    a = [0] * n
-    for k, (i, j, o, ar) in enumerate(bonds.tolist() if hasattr(bonds, "tolist") else bonds):
-        i, j = int(i), int(j)
-        if ar and in_ring[k]:
-            a[i] += 1
-            a[j] += 1
-        else:
-            v[i] += int(o)
-            v[j] += int(o)
-    count = 0
-    for k in range(n):
-        q = 0 if formal_charges is None else int(formal_charges[k])
-        allowed = ALLOWED_VALENCE_CHARGED.get((symbols[k], q), ())
-        opts = (v[k] + a[k], v[k] + a[k] + 1) if a[k] else (v[k],)
-        count += any(x in allowed for x in opts)
-    return count
+    rows = [(int(i), int(j), int(o), bool(ar) and in_ring[k])
+            for k, (i, j, o, ar) in enumerate(bonds.tolist() if hasattr(bonds, "tolist") else bonds)]
+    return stable_atoms(symbols, formal_charges, rows)
 
 
 def score_one(symbols, bonds, protocol="edm", formal_charges=None):
-    """-> (valid, smiles, full_smiles, n_fragments, reason, revisited_n_stable|None)."""
+    """-> (valid, smiles, full_smiles, n_fragments, reason, revisited per-atom stability|None)."""
     from rdkit import Chem
 
     bt = _init()

@@ -61,6 +61,11 @@ class Report:
     molecules: list
     dataset: str = "qm9"
     protocol: str = "edm"
+    #: the evaluator's bonds, (E, 5) int rows (molecule, i, j, order, aromatic) with atom indices
+    #: counted over each molecule's masked atoms, and per-atom stability (M, N) bool (same
+    #: indexing); set by :func:`evaluate`, None on reports rebuilt from JSON
+    bonds: Any = dataclasses.field(default=None, repr=False, compare=False)
+    atom_stable: Any = dataclasses.field(default=None, repr=False, compare=False)
 
     def to_dict(self, molecules: bool = False) -> dict:
         d = dict(self.metrics)
@@ -265,6 +270,12 @@ def merge_reports(reports: Iterable[Report], reference_smiles=None) -> Report:
     mols = [m for r in reports for m in r.molecules]
     ref = load_reference(reference_smiles)
     rep = Report({}, mols, ds.pop(), pr.pop())
+    if all(r.bonds is not None and r.atom_stable is not None for r in reports):
+        offsets = np.cumsum([0] + [len(r.molecules) for r in reports])
+        rep.bonds = np.concatenate([r.bonds + np.array([o, 0, 0, 0, 0]) for r, o in zip(reports, offsets)])
+        width = max(r.atom_stable.shape[1] for r in reports)
+        rep.atom_stable = np.concatenate([np.pad(r.atom_stable, [(0, 0), (0, width - r.atom_stable.shape[1])])
+                                          for r in reports])
     rep.metrics = compute_metrics(mols, dataset=rep.dataset, protocol=rep.protocol, reference=ref)
     return rep
 
@@ -292,7 +303,8 @@ def _aromatic_band(decoder, dtype):
     return lo.astype(dtype), hi.astype(dtype)
 
 
-def _perceive_all(Pc, Tk, nat, model, single_graph, protocol, n_stable, bond_parts, arom_lo, arom_hi):
+def _perceive_all(Pc, Tk, nat, model, single_graph, protocol, n_stable, bond_parts, arom_lo, arom_hi,
+                  atom_ok=None):
     """Bond perception for all molecules, grouped by atom count (EDM's torch
     distance path depends on the atom count, so a group holds one size)."""
     for n in np.unique(nat):
@@ -306,7 +318,10 @@ def _perceive_all(Pc, Tk, nat, model, single_graph, protocol, n_stable, bond_par
             Pg = np.ascontiguousarray(Pc[r, :n])
             Tg = Tk[r, :n]
             valence, og, dg = perceive_group(Pg, Tg, model, single_graph)
-            n_stable[r] = atom_stable(valence, Tg, model).sum(axis=1)
+            ok = atom_stable(valence, Tg, model)
+            n_stable[r] = ok.sum(axis=1)
+            if atom_ok is not None:
+                atom_ok[r, :n] = ok
             b, i, j = np.nonzero(og)
             o = og[b, i, j]
             if protocol == "revisited":
@@ -361,11 +376,12 @@ def evaluate(positions, atom_types, node_mask=None, *, dataset: str = "qm9", pro
         arom_lo, arom_hi = _aromatic_band(decoder, Pc.dtype)
 
     n_stable = np.zeros(M, dtype=np.int64)
+    atom_ok = np.zeros((M, N), dtype=bool)
     bond_parts = []  # (mol, i, j, order, aromatic)
     with single_torch_thread():
         _perceive_all(Pc, Tk, nat, model, single_graph, protocol, n_stable, bond_parts,
-                      arom_lo if protocol == "revisited" else None, arom_hi if protocol == "revisited" else None)
-
+                      arom_lo if protocol == "revisited" else None, arom_hi if protocol == "revisited" else None,
+                      atom_ok)
 
     # RDKit jobs: every molecule with atoms, finite coordinates, known elements.
     todo = np.nonzero((nat > 0) & ~nonfinite & ~unknown)[0]
@@ -393,7 +409,11 @@ def evaluate(positions, atom_types, node_mask=None, *, dataset: str = "qm9", pro
         n = nat_l[m]
         if todo_l[m]:
             valid, smi, full, nfrag, reason, rev_stable = next(res_iter)
-            ns = nst_l[m] if rev_stable is None else int(rev_stable)
+            if rev_stable is None:
+                ns = nst_l[m]
+            else:  # the revisited rule's per-atom flags, from the RDKit workers
+                ns = int(sum(rev_stable))
+                atom_ok[m, :n] = rev_stable
             records.append(Rec(ns == n, ns, n, bool(valid), smi, reason, full, nfrag))
             continue
         if n == 0:
@@ -408,7 +428,7 @@ def evaluate(positions, atom_types, node_mask=None, *, dataset: str = "qm9", pro
         records.append(Rec(False, nst_l[m], n, False, None, reason, None, 0))
 
     metrics = compute_metrics(records, dataset=dataset, protocol=protocol, reference=ref)
-    return Report(metrics, records, dataset, protocol)
+    return Report(metrics, records, dataset, protocol, bonds=allb, atom_stable=atom_ok)
 
 
 def evaluate_edm(molecules: dict | None = None, *, one_hot=None, x=None, node_mask=None, charges=None,

@@ -261,9 +261,32 @@ def write_sdf(path, positions, atom_types, node_mask=None, dataset: str = "qm9")
         w.close()
 
 
+def concat_arrays(parts) -> dict:
+    """Concatenate molecule arrays of different padded widths N (pads with masked zeros);
+    ``charges`` / ``formal_charges`` are kept when every part has them."""
+    parts = list(parts)
+    if not parts:
+        return {"positions": np.zeros((0, 1, 3), np.float32), "atom_types": np.zeros((0, 1), np.int64),
+                "node_mask": np.zeros((0, 1), bool)}
+    N = max(p["positions"].shape[1] for p in parts)
+    out = {}
+    for key, fill in (("positions", 0.0), ("atom_types", 0), ("node_mask", False), ("charges", 0),
+                      ("formal_charges", 0)):
+        if not all(p.get(key) is not None for p in parts):
+            continue
+        arrs = []
+        for p in parts:
+            a = np.asarray(p[key])
+            pad = [(0, 0), (0, N - a.shape[1])] + [(0, 0)] * (a.ndim - 2)
+            arrs.append(np.pad(a, pad, constant_values=fill) if N != a.shape[1] else a)
+        out[key] = np.concatenate(arrs, axis=0)
+    return out
+
+
 def evaluate_file(path, dataset: str = "qm9", protocol: str = "edm", reference_smiles=None,
-                  n_jobs: int | None = None):
-    """Read a molecule file and score it; unreadable entries count as invalid."""
+                  n_jobs: int | None = None, return_arrays: bool = False):
+    """Read a molecule file and score it; unreadable entries count as invalid.
+    ``return_arrays=True`` -> (report, the arrays read), e.g. to export the molecules."""
     d = read_molecules(path, dataset=dataset)
     fc = d.get("formal_charges")
     try:
@@ -275,4 +298,4 @@ def evaluate_file(path, dataset: str = "qm9", protocol: str = "edm", reference_s
     for idx, reason in d["errors"].items():
         if idx < len(rep.molecules):
             rep.molecules[idx].reason = reason
-    return rep
+    return (rep, d) if return_arrays else rep

@@ -54,22 +54,6 @@ ALLOWED_VALENCE: dict[str, tuple[int, ...]] = {
     "Hg": (1, 2), "Bi": (3, 5),
 }
 
-# Allowed valences by (element, formal charge) for the opt-in "revisited"
-# protocol (charge-aware, in the spirit of Nikitin et al. 2025).  Neutral S
-# may be 2, 4 or 6 there.
-ALLOWED_VALENCE_CHARGED: dict[tuple[str, int], tuple[int, ...]] = {
-    ("H", 0): (1,), ("H", 1): (0,),
-    ("B", 0): (3,), ("B", -1): (4,),
-    ("C", 0): (4,), ("C", 1): (3,), ("C", -1): (3,),
-    ("N", 0): (3,), ("N", 1): (4,), ("N", -1): (2,),
-    ("O", 0): (2,), ("O", 1): (3,), ("O", -1): (1,),
-    ("F", 0): (1,), ("Cl", 0): (1,), ("Br", 0): (1,), ("I", 0): (1, 3, 5),
-    ("Al", 0): (3,), ("Si", 0): (4,),
-    ("P", 0): (3, 5), ("P", 1): (4,), ("P", -1): (2,),
-    ("S", 0): (2, 4, 6), ("S", 1): (3,), ("S", -1): (1,),
-    ("As", 0): (3, 5), ("Hg", 0): (1, 2), ("Bi", 0): (3, 5),
-}
-
 QM9_DECODER = ("H", "C", "N", "O", "F")
 GEOM_DECODER = ("H", "B", "C", "N", "O", "F", "Al", "Si", "P", "S", "Cl", "As", "Br", "I", "Hg", "Bi")
 DECODERS = {"qm9": QM9_DECODER, "geom": GEOM_DECODER}

@@ -1,0 +1,189 @@
+"""Molecules a person can look at: an SDF with the evaluator's bonds and verdicts, and a PNG
+grid of 2D depictions.
+
+``write_sdf`` writes one record per molecule, in input order, with the bonds the evaluator
+built the RDKit molecule from (EDM's distance bonds; under ``--dataset geom --protocol edm``
+these are single bonds, as EDM gives RDKit) and, as SDF properties:
+
+* ``stomax_index`` (0-based molecule index), ``stomax_stable``, ``stomax_valid`` (1/0),
+  ``stomax_n_stable_atoms``, ``stomax_n_atoms``, ``stomax_smiles`` (empty when invalid),
+* ``stomax_reason``: why the molecule is invalid (absent when valid), ``stomax_unstable_atoms``:
+  the unstable atoms as ``index:element`` (0-based atom indices; absent when stable),
+* ``stomax_aromatic_bonds`` (revisited protocol): 0-based indices of the bonds counted as
+  aromatic, ``stomax_dataset``, ``stomax_protocol``.
+
+Formal charges (revisited protocol) are set on the atoms.  Non-finite coordinates are written
+as 0 (the reason says so); an element the decoder lacks is written as a dummy atom ``*``.
+
+``write_png`` draws the first molecules (hydrogens shown in their heavy atom's label, as NH2, OH, except
+those that are unstable or not bound to exactly one heavy atom, which are drawn as atoms), unstable atoms highlighted, each legend ``#index stable|unstable,
+valid|invalid``.
+"""
+from __future__ import annotations
+
+import os
+from typing import Iterator
+
+import numpy as np
+
+from . import tables
+from .core import Report, _compact, _norm_dataset, coerce_inputs, _to_numpy
+
+#: molecules drawn in the PNG grid by default, and per row
+PNG_MOLECULES = 24
+PNG_PER_ROW = 6
+
+
+def _rdkit():
+    from rdkit import Chem, RDLogger
+
+    RDLogger.DisableLog("rdApp.*")
+    return Chem
+
+
+def _bond_type(Chem, order: int):
+    return {1: Chem.BondType.SINGLE, 2: Chem.BondType.DOUBLE, 3: Chem.BondType.TRIPLE}.get(
+        int(order), Chem.BondType.AROMATIC)
+
+
+def report_mols(report: Report, positions, atom_types, node_mask=None, formal_charges=None, *,
+                limit: int | None = None, aromatic_bond_type: bool = False) -> Iterator:
+    """RDKit molecules (unsanitised, explicit hydrogens, one conformer) of an evaluated set,
+    built from ``report``'s bonds, with the per-molecule verdicts as properties.
+
+    ``positions``/``atom_types``/``node_mask`` are the arrays ``report`` was computed from.
+    ``aromatic_bond_type=True`` writes the bonds the revisited protocol counts as aromatic as
+    RDKit AROMATIC bonds (the form the reference's stability code reads) instead of their
+    distance order."""
+    Chem = _rdkit()
+    from rdkit.Geometry import Point3D
+
+    if report.bonds is None or report.atom_stable is None:
+        raise ValueError("this report carries no bonds (it was rebuilt from JSON or merged); "
+                         "evaluate the molecules again to export them")
+    decoder = tables.DECODERS[_norm_dataset(report.dataset)]
+    P, T, mask = coerce_inputs(positions, atom_types, node_mask, decoder)
+    if len(P) != len(report.molecules):
+        raise ValueError(f"{len(P)} molecules given but the report scored {len(report.molecules)}")
+    FC = None if formal_charges is None else np.asarray(_to_numpy(formal_charges)).astype(np.int64)
+    Pc, Tc, FCc = _compact(P, T, mask, FC)
+    bonds = report.bonds
+    starts = np.searchsorted(bonds[:, 0], np.arange(len(P)))
+    ends = np.searchsorted(bonds[:, 0], np.arange(len(P)), side="right")
+    revisited = report.protocol == "revisited"
+    M = len(P) if limit is None else min(len(P), int(limit))
+    for m in range(M):
+        rec = report.molecules[m]
+        n = rec.n_atoms
+        mol = Chem.RWMol()
+        for k in range(n):
+            t = int(Tc[m, k])
+            atom = Chem.Atom(decoder[t] if 0 <= t < len(decoder) else 0)
+            if FCc is not None and FCc[m, k]:
+                atom.SetFormalCharge(int(FCc[m, k]))
+            atom.SetNoImplicit(True)
+            mol.AddAtom(atom)
+        rows = bonds[starts[m]:ends[m]]
+        arom = []
+        for b, (_, i, j, o, ar) in enumerate(rows.tolist()):
+            mol.AddBond(int(i), int(j), _bond_type(Chem, 4 if (ar and aromatic_bond_type) else o))
+            if ar and aromatic_bond_type:
+                bond = mol.GetBondWithIdx(b)
+                bond.SetIsAromatic(True)
+                mol.GetAtomWithIdx(int(i)).SetIsAromatic(True)
+                mol.GetAtomWithIdx(int(j)).SetIsAromatic(True)
+            if ar:
+                arom.append(b)
+        conf = Chem.Conformer(n)
+        xyz = np.where(np.isfinite(Pc[m, :n]), Pc[m, :n], 0.0)
+        for k in range(n):
+            conf.SetAtomPosition(k, Point3D(*map(float, xyz[k])))
+        mol.AddConformer(conf, assignId=True)
+        out = mol.GetMol()
+        out.SetProp("_Name", f"stomax molecule {m}")
+        out.SetIntProp("stomax_index", m)
+        out.SetIntProp("stomax_stable", int(bool(rec.stable)))
+        out.SetIntProp("stomax_valid", int(bool(rec.valid)))
+        out.SetIntProp("stomax_n_stable_atoms", int(rec.n_stable_atoms))
+        out.SetIntProp("stomax_n_atoms", int(n))
+        out.SetProp("stomax_smiles", rec.smiles or "")
+        if rec.reason:
+            out.SetProp("stomax_reason", rec.reason)
+        bad = [k for k in range(n) if not report.atom_stable[m, k]]
+        if bad:
+            out.SetProp("stomax_unstable_atoms", " ".join(
+                f"{k}:{out.GetAtomWithIdx(k).GetSymbol()}" for k in bad))
+        if revisited:
+            out.SetProp("stomax_aromatic_bonds", " ".join(map(str, arom)))
+        out.SetProp("stomax_dataset", report.dataset)
+        out.SetProp("stomax_protocol", report.protocol)
+        yield out
+
+
+def write_sdf(path, report: Report, positions, atom_types, node_mask=None, formal_charges=None) -> int:
+    """Write every molecule of ``report`` (see the module docstring); returns the count."""
+    Chem = _rdkit()
+    path = os.fspath(path)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp"
+    w = Chem.SDWriter(tmp)
+    w.SetKekulize(False)
+    w.SetForceV3000(False)
+    count = 0
+    try:
+        for mol in report_mols(report, positions, atom_types, node_mask, formal_charges):
+            w.write(mol)
+            count += 1
+    finally:
+        w.close()
+    os.replace(tmp, path)
+    return count
+
+
+def _depiction(Chem, mol):
+    """2D copy without the hydrogens a reader can infer; -> (mol, kept old indices)."""
+    unstable = {int(s.split(":")[0]) for s in (mol.GetProp("stomax_unstable_atoms").split()
+                                                if mol.HasProp("stomax_unstable_atoms") else [])}
+    drop = [a.GetIdx() for a in mol.GetAtoms()
+            if a.GetAtomicNum() == 1 and a.GetIdx() not in unstable and a.GetDegree() == 1
+            and a.GetNeighbors()[0].GetAtomicNum() > 1]
+    rw = Chem.RWMol(mol)
+    rw.RemoveAllConformers()
+    for k in drop:  # the heavy atom shows its hydrogens in its label (NH2, OH)
+        a = rw.GetAtomWithIdx(k).GetNeighbors()[0]
+        a.SetNumExplicitHs(a.GetNumExplicitHs() + 1)
+    for k in sorted(drop, reverse=True):
+        rw.RemoveAtom(k)
+    keep = [k for k in range(mol.GetNumAtoms()) if k not in set(drop)]
+    d = rw.GetMol()
+    d.UpdatePropertyCache(strict=False)
+    from rdkit.Chem import rdDepictor
+
+    rdDepictor.Compute2DCoords(d)
+    return d, keep, unstable
+
+
+def write_png(path, report: Report, positions, atom_types, node_mask=None, formal_charges=None, *,
+              n: int = PNG_MOLECULES, per_row: int = PNG_PER_ROW, size: int = 260) -> int:
+    """Draw the first ``n`` molecules as a grid; returns how many were drawn."""
+    Chem = _rdkit()
+    from rdkit.Chem import Draw
+
+    mols, legends, highlights = [], [], []
+    for mol in report_mols(report, positions, atom_types, node_mask, formal_charges, limit=n):
+        d, keep, unstable = _depiction(Chem, mol)
+        mols.append(d)
+        highlights.append([keep.index(k) for k in sorted(unstable) if k in keep])
+        legends.append(f"#{mol.GetIntProp('stomax_index')} "
+                       f"{'stable' if mol.GetIntProp('stomax_stable') else 'unstable'}, "
+                       f"{'valid' if mol.GetIntProp('stomax_valid') else 'invalid'}")
+    if not mols:
+        return 0
+    img = Draw.MolsToGridImage(mols, molsPerRow=min(per_row, len(mols)), subImgSize=(size, size),
+                               legends=legends, highlightAtomLists=highlights, returnPNG=False)
+    path = os.fspath(path)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp.png"
+    img.save(tmp)
+    os.replace(tmp, path)
+    return len(mols)
