@@ -11,6 +11,8 @@ UPSTREAMS = {
     "edm": ("STOMAX_EDM_REPO", "equivariant_diffusion/en_diffusion.py"),
     "geobfn": ("STOMAX_GEOBFN_REPO", "core/model/bfn/bfn_base.py"),
     "unigem": ("STOMAX_UNIGEM_REPO", "equivariant_diffusion/en_diffusion.py"),
+    # the reference evaluation code of "GEOM-Drugs Revisited" (isayevlab/geom-drugs-3dgen-evaluation)
+    "revisited": ("STOMAX_REVISITED_REPO", "geom_utils/molecule_stability.py"),
 }
 
 

@@ -484,3 +484,47 @@ def test_a_model_that_cannot_load_is_named_in_the_error(tmp_path):
     res = CliRunner().invoke(bench_command, ["--model", f"embedded:{bad}", "--no-progress", "--out", str(tmp_path / "o")])
     assert res.exit_code != 0 and "could not load the model" in res.output and "broken.pt" in res.output
     assert not (tmp_path / "o").exists()
+
+
+def test_rows_write_their_molecules_as_sdf_and_png(tmp_path):
+    from rdkit import Chem
+
+    out = tmp_path / "run"
+    bench("--samplers", "default,stomax(var=unigem)", "--n-samples", 12, "--shard-size", 5,
+          "--steps", "3,4", "--png-molecules", 4, "--out", out)
+    rows = results(out)["rows"]
+    names = sorted(p.name for p in (out / "molecules").iterdir())
+    assert len(names) == 2 * len(rows) and all(n.startswith(("3steps_", "4steps_")) for n in names)
+    for r in rows:
+        stem = out / "molecules" / f"{r['steps']}steps_{r['label'].replace('(', '_').rstrip(')')}"
+        mols = list(Chem.SDMolSupplier(str(stem) + ".sdf", sanitize=False, removeHs=False))
+        assert len(mols) == r["n"] == 12
+        assert np.mean([m.GetIntProp("stomax_stable") for m in mols]) == pytest.approx(r["mol_stability"])
+        assert np.mean([m.GetIntProp("stomax_valid") for m in mols]) == pytest.approx(r["validity"])
+        assert (Path(str(stem) + ".png")).stat().st_size > 1000
+    # shard folders carry the row name in front of the row key
+    assert sorted(p.name.rsplit("-", 1)[1] for p in (out / "shards").iterdir()) == sorted(r["row_key"] for r in rows)
+    # a deleted picture is redrawn by `report`; --no-molecules writes none
+    victim = next((out / "molecules").glob("*.png"))
+    victim.unlink()
+    assert CliRunner().invoke(bench_command, ["report", "--out", str(out), "--no-progress",
+                                              "--no-data-row"]).exit_code == 0
+    assert victim.exists()
+    out2 = tmp_path / "none"
+    bench("--samplers", "default", "--n-samples", 3, "--no-molecules", "--out", out2)
+    assert not (out2 / "molecules").exists()
+
+
+def test_run_with_key_only_shard_folders_resumes_in_place(tmp_path):
+    """Runs from before row names (shards/<row key>/) keep their folders and resume."""
+    out = tmp_path / "old"
+    bench("--samplers", "default,stomax", "--n-samples", 10, "--shard-size", 5, "--out", out)
+    before = numbers(out)
+    for d in list((out / "shards").iterdir()):  # make it look like an old run, one shard missing
+        d.rename(d.with_name(d.name.rsplit("-", 1)[1]))
+    victim = next((out / "shards").glob("*/s0_00000005_5.json"))
+    victim.unlink()
+    res = bench("--samplers", "default,stomax", "--n-samples", 10, "--shard-size", 5, "--out", out)
+    assert "3 already done, 1 to sample" in res.output
+    assert victim.exists() and numbers(out) == before
+    assert all("-" not in d.name for d in (out / "shards").iterdir())

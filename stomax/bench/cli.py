@@ -9,7 +9,7 @@ import click
 
 from ..errors import StomaxError
 from .runner import (DEFAULT_BATCH_SIZE, DEFAULT_N_SAMPLES, DEFAULT_SAMPLERS, DEFAULT_STEPS,
-                     render_report, run_bench)
+                     MOLECULES_DRAWN, render_report, run_bench)
 
 _EPILOG = """\b
 Examples:
@@ -81,12 +81,17 @@ def _fail(exc: Exception):
               help="CPUs of a local Ray started for this run.")
 @click.option("--plugin", "plugins", multiple=True, metavar="MODULE|FILE.py",
               help="Load an extra stomax plugin (adapter or sampler) that is not installed.")
+@click.option("--molecules/--no-molecules", "write_mols", default=True, show_default=True,
+              help="Write each row's molecules to OUT/molecules/<row>.sdf (the evaluator's bonds, "
+                   "per-molecule stomax_stable / stomax_valid / stomax_reason) and a PNG grid.")
+@click.option("--png-molecules", type=click.IntRange(min=0), default=MOLECULES_DRAWN, show_default=True,
+              help="Molecules drawn per row in OUT/molecules/<row>.png (0: no PNG).")
 @click.option("--report-only", is_flag=True, help="Only re-render the reports from the shards in --out.")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bars.")
 @click.pass_context
 def bench_command(ctx, models, checkouts, samplers, params, steps, n_samples, seeds, batch_size,
                   shard_size, out, dataset, protocol, novelty, data_row, executor, device, threads, ray_address,
-                  ray_num_cpus, plugins, report_only, progress):
+                  ray_num_cpus, plugins, write_mols, png_molecules, report_only, progress):
     """Benchmark samplers on a trained model: the paper's table (and Fig. 1 for
     interpolation sweeps), from resumable shards.
 
@@ -101,14 +106,14 @@ def bench_command(ctx, models, checkouts, samplers, params, steps, n_samples, se
             if out is None:
                 raise click.UsageError("--report-only needs --out DIR")
             render_report(out, protocol=protocol, novelty=novelty, data_row=data_row, plugins=plugins,
-                          progress=progress, echo=click.echo)
+                          molecules=png_molecules if write_mols else None, progress=progress, echo=click.echo)
             return
         run_bench(model=list(models), checkout=list(checkouts), samplers=samplers, params=params, steps=steps,
                   n_samples=n_samples, seeds=seeds, batch_size=batch_size, shard_size=shard_size,
                   out=out, dataset=dataset, protocol=protocol, executor=executor,
                   device=_device(device), threads=threads, plugins=plugins, ray_address=ray_address,
-                  ray_num_cpus=ray_num_cpus, novelty=novelty, data_row=data_row, progress=progress,
-                  echo=click.echo)
+                  ray_num_cpus=ray_num_cpus, novelty=novelty, data_row=data_row,
+                  molecules=png_molecules if write_mols else None, progress=progress, echo=click.echo)
     except StomaxError as exc:
         _fail(exc)
 
@@ -120,13 +125,15 @@ def bench_command(ctx, models, checkouts, samplers, params, steps, n_samples, se
 @click.option("--novelty/--no-novelty", default=False, show_default=True)
 @click.option("--data-row/--no-data-row", default=True, show_default=True)
 @click.option("--plugin", "plugins", multiple=True, metavar="MODULE|FILE.py")
+@click.option("--molecules/--no-molecules", "write_mols", default=True, show_default=True)
+@click.option("--png-molecules", type=click.IntRange(min=0), default=MOLECULES_DRAWN, show_default=True)
 @click.option("--progress/--no-progress", default=True, show_default=True)
-def report_command(out, protocol, novelty, data_row, plugins, progress):
+def report_command(out, protocol, novelty, data_row, plugins, write_mols, png_molecules, progress):
     """Re-render results.{md,csv,json} and the figure from the shards in --out (no sampling;
     an unfinished run is reported with its incomplete rows marked)."""
     try:
         render_report(out, protocol=protocol, novelty=novelty, data_row=data_row, plugins=plugins,
-                      progress=progress, echo=click.echo)
+                      molecules=png_molecules if write_mols else None, progress=progress, echo=click.echo)
     except StomaxError as exc:
         _fail(exc)
 

@@ -21,15 +21,31 @@ METRIC_KEYS = ("atom_stability", "mol_stability", "validity", "uniqueness", "val
 RATE_KEYS = ("atom_stability", "mol_stability", "validity", "uniqueness", "valid_and_unique", "novelty")
 
 
-def score(arrays: dict, *, dataset: str, protocol: str, reference_smiles=None) -> dict:
+def score(arrays: dict, *, dataset: str, protocol: str, reference_smiles=None, molecules=None) -> dict:
+    """Metrics of the merged ``arrays``; ``molecules=(sdf, png, n)`` also writes them out."""
     try:
         from ..evaluate import evaluate
     except ImportError as exc:  # pragma: no cover - the evaluator ships with stomax
         raise BenchStoreError(f"the shared evaluator stomax.evaluate cannot be imported: {exc}") from exc
     rep = evaluate(arrays["positions"], arrays["atom_types"], arrays["node_mask"], dataset=dataset,
                    protocol=protocol, reference_smiles=reference_smiles)
+    if molecules is not None:
+        write_molecules(rep, arrays, *molecules)
     m = dict(rep.metrics)
     return {k: m.get(k) for k in METRIC_KEYS}
+
+
+def write_molecules(rep, arrays: dict, sdf, png, n_png: int) -> None:
+    """The row's molecules as an SDF (evaluator's bonds and verdicts) and a PNG grid."""
+    from ..evaluate.export import write_png, write_sdf
+
+    args = (rep, arrays["positions"], arrays["atom_types"], arrays["node_mask"])
+    try:
+        write_sdf(sdf, *args)
+        if n_png:
+            write_png(png, *args, n=n_png)
+    except OSError as exc:
+        raise BenchStoreError(f"cannot write the molecules of a row to {sdf.parent}: {exc}") from exc
 
 
 def _std(values) -> float | None:
@@ -41,9 +57,12 @@ def _std(values) -> float | None:
 
 def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, protocol: str,
                   reference_smiles=None, reference_id: str | None = None,
-                  allow_partial: bool = True, run_hash: str | None = None) -> dict:
+                  allow_partial: bool = True, run_hash: str | None = None,
+                  molecules: tuple | None = None) -> dict:
     """Score the finished shards among ``refs`` (one cell).  Returns ``{"metrics", "per_seed",
-    "std", "n", "n_expected", "complete", "sampling_seconds", "env", "model_info"}``."""
+    "std", "n", "n_expected", "complete", "sampling_seconds", "env", "model_info"}``.
+    ``molecules=(sdf path, png path, n drawn)`` also writes the cell's molecules (rewritten
+    whenever the scores are, and when a file is missing)."""
     done = [r for r in refs if store.is_done(r, run_hash)]  # shards of another run never count
     complete = len(done) == len(refs)
     n_expected = sum(r.count for r in refs)
@@ -64,7 +83,8 @@ def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, proto
     if cache.exists():
         try:
             cached = json.loads(cache.read_text())
-            if cached.get("cache_key") == cache_key:
+            if cached.get("cache_key") == cache_key and (
+                    molecules is None or (molecules[0].exists() and (not molecules[2] or molecules[1].exists()))):
                 return cached["result"]
         except (ValueError, KeyError):
             pass
@@ -82,7 +102,7 @@ def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, proto
             per_seed[str(s)] = score(merge_arrays(parts), dataset=dataset, protocol=protocol,
                                      reference_smiles=reference_smiles)
     metrics = score(merge_arrays(merged_parts), dataset=dataset, protocol=protocol,
-                    reference_smiles=reference_smiles)
+                    reference_smiles=reference_smiles, molecules=molecules)
     std = {k: _std([per_seed[s].get(k) for s in per_seed]) for k in RATE_KEYS} if per_seed else {}
     result = {"metrics": metrics, "per_seed": per_seed, "std": std,
               "n": sum(r.count for r in done), "n_expected": n_expected, "complete": complete,

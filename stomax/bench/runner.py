@@ -24,6 +24,9 @@ DEFAULT_BATCH_SIZE = 100
 #: the Data row scores at least this many training molecules (about a second): its sampling
 #: noise stays well below the rows' (the paper's Data row is the whole set)
 DATA_ROW_MOLECULES = 5000
+#: each row's molecules go to OUT/molecules/<row name>.sdf, the first MOLECULES_DRAWN to a PNG
+MOLECULES_DIR = "molecules"
+MOLECULES_DRAWN = 24
 
 
 def _reference(novelty: bool, dataset: str):
@@ -59,10 +62,11 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
               dataset: str | None = None, protocol: str = "edm", executor: str = "local",
               device: str = "cpu", plugins: Sequence[str] = (), ray_address: str | None = None,
               ray_num_cpus: int | None = None, threads: int | None = 1,
-              novelty: bool = False, data_row: bool = True,
+              novelty: bool = False, data_row: bool = True, molecules: int = MOLECULES_DRAWN,
               progress: bool = True, echo: Callable[[str], None] = print) -> dict:
     """Run (or resume) a bench and write its reports.  Returns ``{"out", "rows", "markdown",
-    "figures", "sampled", "reused"}``."""
+    "figures", "sampled", "reused"}``.  ``molecules``: write ``OUT/molecules/<row>.sdf`` and a
+    PNG of the first ``molecules`` molecules per row (0: the SDF only, None: neither)."""
     if executor not in EXECUTORS:
         raise BenchConfigError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     if executor == "ray":
@@ -142,14 +146,14 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
                 run_ray([t for tasks in todo for t in tasks], plugins=list(plugins), address=ray_address,
                         num_cpus=ray_num_cpus, progress=progress)
     result = render_report(store.root, protocol=protocol, novelty=novelty, data_row=data_row,
-                           progress=progress, echo=echo)
+                           molecules=molecules, progress=progress, echo=echo)
     result.update(sampled=n_todo, reused=reused)
     return result
 
 
 def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = False,
-                  data_row: bool = True, plugins: Sequence[str] = (), progress: bool = True,
-                  echo: Callable[[str], None] = print) -> dict:
+                  data_row: bool = True, plugins: Sequence[str] = (), molecules: int | None = MOLECULES_DRAWN,
+                  progress: bool = True, echo: Callable[[str], None] = print) -> dict:
     """Score the shards in ``out`` (merged per cell) and (re)write results.{json,md,csv} and the
     interpolation figure.  Needs no model: only ``bench.json`` and the shards."""
     load_plugins(plugins)
@@ -166,9 +170,13 @@ def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = Fal
 
     evaluated = {}
     for _, _, key in tqdm(plan.rows(), desc="scoring", unit="row", disable=not progress, dynamic_ncols=True):
+        mols = None
+        if molecules is not None:
+            folder, name = store.root / MOLECULES_DIR, store.row_name(key) or key
+            mols = (folder / f"{name}.sdf", folder / f"{name}.png", int(molecules))
         evaluated[key] = evaluate_cell(store, plan.shards_of_key(key), dataset=plan.dataset,
                                        protocol=protocol, reference_smiles=reference, reference_id=ref_id,
-                                       run_hash=run_hash)
+                                       run_hash=run_hash, molecules=mols)
     rows = build_rows(plan, evaluated, labels, run_hash)
     title = header(plan, rows, protocol)
     figures = draw_interpolation(rows, store.root, title=plan.dataset.upper())
@@ -179,6 +187,8 @@ def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = Fal
     echo(rep["markdown"])
     for f in figures:
         echo(f"figure: {store.root / f}")
+    if molecules is not None:
+        echo(f"molecules: {store.root / MOLECULES_DIR}/<row>.sdf" + (" and .png" if molecules else ""))
     echo(f"results: {store.root / 'results.md'}, results.csv, results.json")
     return {"out": store.root, "rows": rows, "markdown": rep["markdown"], "figures": figures,
             "json": rep["json"]}
