@@ -89,11 +89,12 @@ def test_revisited_sdf_carries_charges_and_aromatic_bonds(tmp_path):
     assert [m.stable for m in rep.molecules] == [True, True]
     write_sdf(tmp_path / "r.sdf", rep, P2, T2, M2, FC)
     benzene, ammonium = Chem.SDMolSupplier(str(tmp_path / "r.sdf"), sanitize=False, removeHs=False)
-    assert len(benzene.GetProp("stomax_aromatic_bonds").split()) == 6
-    assert ammonium.GetAtomWithIdx(0).GetFormalCharge() == 1 and ammonium.GetProp("stomax_aromatic_bonds") == ""
-    # the aromatic form is what the reference's stability code reads
-    arom = next(report_mols(rep, P2, T2, M2, FC, aromatic_bond_type=True))
-    assert sum(b.GetBondType() == Chem.BondType.AROMATIC for b in arom.GetBonds()) == 6
+    # the bonds the rule counts as aromatic are aromatic in the file (what the reference reads)
+    assert sum(b.GetBondType() == Chem.BondType.AROMATIC for b in benzene.GetBonds()) == 6
+    assert ammonium.GetAtomWithIdx(0).GetFormalCharge() == 1
+    assert all(b.GetBondType() == Chem.BondType.SINGLE for b in ammonium.GetBonds())
+    kekule = next(report_mols(rep, P2, T2, M2, FC))
+    assert sum(b.GetBondType() == Chem.BondType.AROMATIC for b in kekule.GetBonds()) == 0
 
 
 def test_png_grid(tmp_path, arrays):

@@ -21,12 +21,13 @@ Protocol "edm" (the default; what every paper in the table uses), as in EDM's
 Distances are computed exactly as EDM does (numpy arithmetic for stability,
 ``torch.cdist`` for the RDKit graph) so results agree bit for bit.
 
-Protocol "revisited" (opt-in, after Nikitin et al. 2025, "GEOM-Drugs
-Revisited"): the same distance bonds, full bond orders for RDKit also on
-GEOM, formal-charge-aware valences (charges from SDF files or
-``formal_charges=``), ring bonds with aromatic lengths count as aromatic
-(valence v + a or v + a + 1, i.e. a Kekule structure), and a molecule is valid
-only if it sanitises as a single fragment.  It is never the default.
+Protocol "revisited" (opt-in, Nikitin et al. 2025, "GEOM-Drugs Revisited",
+arXiv:2505.00169; :mod:`stomax.evaluate.revisited`): the same distance bonds, full bond orders
+for RDKit also on GEOM, ring bonds with aromatic lengths become aromatic bonds, and an atom is
+stable iff its (aromatic bonds, other valence) is in the reference's table for its element and
+formal charge (charges from SDF files or ``formal_charges=``); a molecule is valid only if it
+sanitises as a single fragment.  ``revisited.score_mol(mol)`` applies the same rule to an RDKit
+molecule with its own bonds, as the reference's code does.  It is never the default.
 """
 from .core import (MoleculeRecord, Report, evaluate, evaluate_edm, merge_reports, compute_metrics,
                    load_reference, PROTOCOLS, DATASETS)

@@ -35,26 +35,18 @@ def _sanitize_smiles(mol):
     return Chem.MolToSmiles(mol), None
 
 
-def _revisited_stable_atoms(mol, symbols, bonds, formal_charges):
-    """Per-atom stability (list of bool) under the opt-in "revisited" protocol (:mod:`.revisited`).
-
-    Bond orders are the EDM ones; a ring bond whose length lies in the aromatic band counts as
-    aromatic, and each atom's (aromatic bonds, other valence) must be in the revisited table
-    for its element and formal charge.
+def _revisited_graph(mol, symbols, bonds, formal_charges):
+    """The opt-in "revisited" protocol (:mod:`.revisited`): a ring bond whose length lies in the
+    aromatic band becomes an aromatic bond of ``mol`` (in place, so RDKit sanitises that graph,
+    as the reference does) and each atom's (aromatic bonds, other valence) must be in the
+    revisited table for its element and formal charge.  -> per-atom stability (list of bool).
     """
-    from rdkit import Chem
-    from .revisited import stable_atoms
+    from .revisited import mark_aromatic, ring_aromatic, stable_atoms
 
-    try:
-        m2 = Chem.Mol(mol)
-        m2.UpdatePropertyCache(strict=False)
-        Chem.FastFindRings(m2)
-        ri = m2.GetRingInfo()
-        in_ring = [ri.NumBondRings(k) > 0 for k in range(len(bonds))]
-    except Exception:
-        in_ring = [False] * len(bonds)
-    rows = [(int(i), int(j), int(o), bool(ar) and in_ring[k])
-            for k, (i, j, o, ar) in enumerate(bonds.tolist() if hasattr(bonds, "tolist") else bonds)]
+    rows = bonds.tolist() if hasattr(bonds, "tolist") else list(bonds)
+    arom = ring_aromatic(mol, [r[3] for r in rows])
+    mark_aromatic(mol, arom)
+    rows = [(int(i), int(j), int(o), ar) for (i, j, o, _), ar in zip(rows, arom)]
     return stable_atoms(symbols, formal_charges, rows)
 
 
@@ -80,7 +72,7 @@ def score_one(symbols, bonds, protocol="edm", formal_charges=None):
         for b in blist:
             add(b[0], b[1], bt[b[2]])
         if protocol == "revisited":
-            rev = _revisited_stable_atoms(mol, symbols, bonds, formal_charges)
+            rev = _revisited_graph(mol, symbols, bonds, formal_charges)
         full, err = _sanitize_smiles(mol)
         if full is None:
             return False, None, None, 0, f"RDKit sanitization failed: {err}", rev

@@ -9,10 +9,11 @@ these are single bonds, as EDM gives RDKit) and, as SDF properties:
   ``stomax_n_stable_atoms``, ``stomax_n_atoms``, ``stomax_smiles`` (empty when invalid),
 * ``stomax_reason``: why the molecule is invalid (absent when valid), ``stomax_unstable_atoms``:
   the unstable atoms as ``index:element`` (0-based atom indices; absent when stable),
-* ``stomax_aromatic_bonds`` (revisited protocol): 0-based indices of the bonds counted as
-  aromatic, ``stomax_dataset``, ``stomax_protocol``.
+* ``stomax_dataset``, ``stomax_protocol``.
 
-Formal charges (revisited protocol) are set on the atoms.  Non-finite coordinates are written
+Under the revisited protocol the bonds it counts as aromatic are written as aromatic bonds (SDF
+bond type 4) and formal charges are set on the atoms, so the reference's own
+``compute_molecule_stability.py --sdf`` reads the same graph and gives the same stability.  Non-finite coordinates are written
 as 0 (the reason says so); an element the decoder lacks is written as a dummy atom ``*``.
 
 ``write_png`` draws the first molecules (hydrogens shown in their heavy atom's label, as NH2, OH, except
@@ -28,6 +29,7 @@ import numpy as np
 
 from . import tables
 from .core import Report, _compact, _norm_dataset, coerce_inputs, _to_numpy
+from .revisited import mark_aromatic, ring_aromatic
 
 #: molecules drawn in the PNG grid by default, and per row
 PNG_MOLECULES = 24
@@ -70,7 +72,6 @@ def report_mols(report: Report, positions, atom_types, node_mask=None, formal_ch
     bonds = report.bonds
     starts = np.searchsorted(bonds[:, 0], np.arange(len(P)))
     ends = np.searchsorted(bonds[:, 0], np.arange(len(P)), side="right")
-    revisited = report.protocol == "revisited"
     M = len(P) if limit is None else min(len(P), int(limit))
     for m in range(M):
         rec = report.molecules[m]
@@ -83,17 +84,11 @@ def report_mols(report: Report, positions, atom_types, node_mask=None, formal_ch
                 atom.SetFormalCharge(int(FCc[m, k]))
             atom.SetNoImplicit(True)
             mol.AddAtom(atom)
-        rows = bonds[starts[m]:ends[m]]
-        arom = []
-        for b, (_, i, j, o, ar) in enumerate(rows.tolist()):
-            mol.AddBond(int(i), int(j), _bond_type(Chem, 4 if (ar and aromatic_bond_type) else o))
-            if ar and aromatic_bond_type:
-                bond = mol.GetBondWithIdx(b)
-                bond.SetIsAromatic(True)
-                mol.GetAtomWithIdx(int(i)).SetIsAromatic(True)
-                mol.GetAtomWithIdx(int(j)).SetIsAromatic(True)
-            if ar:
-                arom.append(b)
+        rows = bonds[starts[m]:ends[m]].tolist()
+        for _, i, j, o, _ in rows:
+            mol.AddBond(int(i), int(j), _bond_type(Chem, o))
+        if aromatic_bond_type and rows:  # the bonds the revisited rule counted as aromatic
+            mark_aromatic(mol, ring_aromatic(mol, [r[4] for r in rows]))
         conf = Chem.Conformer(n)
         xyz = np.where(np.isfinite(Pc[m, :n]), Pc[m, :n], 0.0)
         for k in range(n):
@@ -113,8 +108,6 @@ def report_mols(report: Report, positions, atom_types, node_mask=None, formal_ch
         if bad:
             out.SetProp("stomax_unstable_atoms", " ".join(
                 f"{k}:{out.GetAtomWithIdx(k).GetSymbol()}" for k in bad))
-        if revisited:
-            out.SetProp("stomax_aromatic_bonds", " ".join(map(str, arom)))
         out.SetProp("stomax_dataset", report.dataset)
         out.SetProp("stomax_protocol", report.protocol)
         yield out
@@ -131,7 +124,8 @@ def write_sdf(path, report: Report, positions, atom_types, node_mask=None, forma
     w.SetForceV3000(False)
     count = 0
     try:
-        for mol in report_mols(report, positions, atom_types, node_mask, formal_charges):
+        for mol in report_mols(report, positions, atom_types, node_mask, formal_charges,
+                           aromatic_bond_type=report.protocol == "revisited"):
             w.write(mol)
             count += 1
     finally:

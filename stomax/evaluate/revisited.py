@@ -65,6 +65,35 @@ def atom_tuples(n_atoms: int, bonds: Iterable[Sequence]) -> list[tuple[int, int]
     return [(a[k], int(v[k])) for k in range(n_atoms)]
 
 
+def ring_aromatic(mol, flags: Sequence[bool]) -> list[bool]:
+    """Keep the aromatic flag of bond ``k`` of ``mol`` only where that bond is in a ring (the 3D
+    path flags bonds by length; a chain bond of aromatic length is not aromatic)."""
+    from rdkit import Chem
+
+    try:
+        m2 = Chem.Mol(mol)
+        m2.UpdatePropertyCache(strict=False)
+        Chem.FastFindRings(m2)
+        ri = m2.GetRingInfo()
+        return [bool(f) and ri.NumBondRings(k) > 0 for k, f in enumerate(flags)]
+    except Exception:  # noqa: BLE001 - no ring information: nothing counts as aromatic
+        return [False] * len(flags)
+
+
+def mark_aromatic(mol, flags: Sequence[bool]) -> None:
+    """Make bond ``k`` of the RDKit (RW)Mol ``mol`` an aromatic bond, atoms included, where
+    ``flags[k]`` is true: the graph the revisited rule scores, and what RDKit sanitises."""
+    from rdkit import Chem
+
+    for k, ar in enumerate(flags):
+        if ar:
+            bond = mol.GetBondWithIdx(k)
+            bond.SetBondType(Chem.BondType.AROMATIC)
+            bond.SetIsAromatic(True)
+            bond.GetBeginAtom().SetIsAromatic(True)
+            bond.GetEndAtom().SetIsAromatic(True)
+
+
 def atom_stable(symbol: str, charge: int, combo: tuple[int, int]) -> bool:
     """Is ``combo`` = (aromatic bonds, other valence) allowed for this element and charge?"""
     return tuple(combo) in VALENCE_TUPLES.get(symbol, {}).get(int(charge), ())
