@@ -15,6 +15,7 @@ LAZY_COMMANDS = {
     "eval": "stomax.evaluate.cli:eval_command",
     "data": "stomax.data.cli:data_group",
     "bench": "stomax.bench.cli:bench_command",
+    "demo-model": "stomax.demo:demo_command",
 }
 
 REPOS = ("edm", "unigem", "geobfn")

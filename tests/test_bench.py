@@ -528,3 +528,18 @@ def test_run_with_key_only_shard_folders_resumes_in_place(tmp_path):
     assert "3 already done, 1 to sample" in res.output
     assert victim.exists() and numbers(out) == before
     assert all("-" not in d.name for d in (out / "shards").iterdir())
+
+
+def test_upstream_chatter_goes_to_the_bench_log(tmp_path, monkeypatch):
+    monkeypatch.setenv("STOMAX_FAKE_CHATTER", "1")
+    out = tmp_path / "run"
+    res = bench("--samplers", "default", "--n-samples", 3, "--out", out)
+    assert "alphas2" not in res.output and "upstream stderr line" not in res.output
+    assert "SyntaxWarning" not in res.output
+    assert f"upstream output while loading the model (4 lines): {out / 'bench.log'}" in res.output
+    log = (out / "bench.log").read_text()
+    assert "loading --model benchfake" in log and "alphas2" in log and "upstream stderr line" in log
+    assert "SyntaxWarning" in log
+    monkeypatch.delenv("STOMAX_FAKE_CHATTER")
+    again = bench("--samplers", "default", "--n-samples", 3, "--out", out)  # resumed, nothing printed
+    assert "upstream output" not in again.output and (out / "bench.log").read_text() == log

@@ -58,6 +58,13 @@ class FakeAdapter(Adapter):
     summary = "bench test double: jittered small molecules, deterministic per molecule"
 
     def load_model(self, model_path=None, checkout=None, device="cpu"):
+        if os.environ.get("STOMAX_FAKE_CHATTER"):  # talk like an upstream codebase does
+            import sys
+            import warnings
+
+            print("alphas2 [9.99990000e-01 9.99988000e-01 ...]")
+            sys.stderr.write("upstream stderr line\n")
+            warnings.warn("\"is\" with a literal. Did you mean \"==\"?", SyntaxWarning)
         return {"path": model_path, "device": device}
 
     def describe_model(self, model):

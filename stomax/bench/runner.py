@@ -2,9 +2,12 @@
 tables and figure), used by the command line and callable from Python."""
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 from typing import Callable, Sequence
 
+from .._log import upstream_output
 from ..errors import StomaxError
 from .evaluation import data_row as evaluation_data_row
 from .evaluation import evaluate_cell
@@ -26,6 +29,8 @@ DEFAULT_BATCH_SIZE = 100
 DATA_ROW_MOLECULES = 5000
 #: each row's molecules go to OUT/molecules/<row name>.sdf, the first MOLECULES_DRAWN to a PNG
 MOLECULES_DIR = "molecules"
+#: what upstream code printed while the models were loaded
+UPSTREAM_LOG = "bench.log"
 MOLECULES_DRAWN = 24
 
 
@@ -88,15 +93,22 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
     # with the local executor, to sample
     adapters, loaded, infos = [], [], {}
     labels = unique_labels(specs)
+    # what upstream code prints while it is imported and built (EDM: its noise schedule, old
+    # SyntaxWarnings) goes to a log, moved to OUT/bench.log once OUT is known
+    fd, upstream_log = tempfile.mkstemp(prefix="stomax-bench-", suffix=".log")
+    os.close(fd)
     for spec, lab in zip(specs, labels):
         adapter = get_adapter(spec.adapter)
         try:
-            obj = adapter.load_model(spec.path, spec.checkout, "cpu" if executor == "ray" else device)
-        except StomaxError:
+            with upstream_output(upstream_log, f"loading --model {lab}"):
+                obj = adapter.load_model(spec.path, spec.checkout, "cpu" if executor == "ray" else device)
+        except StomaxError as exc:
+            exc.args = (f"{exc.args[0] if exc.args else exc} (upstream output: {upstream_log})", *exc.args[1:])
             raise
         except Exception as exc:  # noqa: BLE001 - a missing file, a bad checkout: say which model
             raise BenchConfigError(f"--model {lab}: adapter {spec.adapter!r} could not load the model "
-                                   f"({spec.path or 'packaged weights'}): {type(exc).__name__}: {exc}") from exc
+                                   f"({spec.path or 'packaged weights'}): {type(exc).__name__}: {exc} "
+                                   f"(upstream output: {upstream_log})") from exc
         adapters.append(adapter)
         loaded.append(obj)
         infos[lab] = canonical(adapter.describe_model(obj) or {})
@@ -120,6 +132,7 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
     with store.lock():
         store.claim(plan.record(), run_hash)
         store.clean_temporaries()
+        _keep_upstream_log(upstream_log, store.root / UPSTREAM_LOG, echo)
 
         row_labels, todo, reused = {}, [[] for _ in specs], 0
         for i, c, key in plan.rows():
@@ -149,6 +162,18 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
                            molecules=molecules, progress=progress, echo=echo)
     result.update(sampled=n_todo, reused=reused)
     return result
+
+
+def _keep_upstream_log(tmp: str, dest: Path, echo) -> None:
+    """Append the temporary upstream log to ``OUT/bench.log``; say so when upstream printed."""
+    text = Path(tmp).read_text(errors="replace")
+    os.unlink(tmp)
+    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.startswith("--- ")]
+    if not lines:
+        return
+    with open(dest, "a", encoding="utf-8") as fh:
+        fh.write(text)
+    echo(f"upstream output while loading the model ({len(lines)} lines): {dest}")
 
 
 def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = False,

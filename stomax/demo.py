@@ -1,0 +1,221 @@
+"""A small demo model in the upstream's own output layout, built from the user's checkout.
+
+Nobody outside the authors has EDM / UniGEM weights at hand, yet ``stomax patch`` is best tried
+on the upstream's own scripts.  :func:`write_demo_model` builds the upstream model with the
+checkout's own code (``qm9.models.get_model``), small (``nf`` x ``n_layers``), with random weights
+or briefly trained on QM9 (EDM only, with the checkout's own loss), and writes what
+``eval_analyze.py`` loads:
+
+    OUT/args.pickle                 the argparse.Namespace main_qm9.py would have written
+    OUT/generative_model_ema.npy    torch.save state dict (what eval_analyze.py loads)
+    OUT/generative_model.npy        the same weights
+
+Nothing of the upstream is copied: the model is built at run time from the checkout given.
+A random-weight model samples garbage molecules, which is all a walk-through of the patch needs.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import pickle
+from pathlib import Path
+
+from .errors import StomaxError
+
+REPOS = ("edm", "unigem")
+
+
+class DemoError(StomaxError, ValueError):
+    """A demo model cannot be built from what was given."""
+
+
+def tiny_args(flavour: str = "edm", dataset: str = "qm9", *, nf: int = 32, n_layers: int = 2,
+              timesteps: int = 1000, **overrides) -> argparse.Namespace:
+    """An ``argparse.Namespace`` like the ``args.pickle`` EDM's / UniGEM's ``main_qm9.py`` writes
+    (their published settings: polynomial_2 schedule, precision 1e-5, l2 loss, norm [1, 4, 10],
+    EMA), shrunk to ``nf`` x ``n_layers``.  ``dataset="geom"`` gives the GEOM-Drugs settings
+    (no charges).  UniGEM: the README's DGAP model with the atom-type and property heads."""
+    a = dict(
+        exp_name="stomax_tiny", model="egnn_dynamics", probabilistic_model="diffusion",
+        diffusion_steps=timesteps, diffusion_noise_schedule="polynomial_2", diffusion_noise_precision=1e-5,
+        diffusion_loss_type="l2", n_epochs=1, batch_size=4, lr=1e-4, brute_force=False, actnorm=True,
+        break_train_epoch=False, dp=False, condition_time=True, clip_grad=True, trace="hutch",
+        n_layers=n_layers, inv_sublayers=1, nf=nf, tanh=True, attention=True, norm_constant=1,
+        sin_embedding=False, ode_regularization=0.001, dataset=dataset, datadir="qm9/temp",
+        filter_n_atoms=None, dequantization="argmax_variational", n_report_steps=1, wandb_usr=None,
+        no_wandb=True, online=False, no_cuda=True, save_model=True, generate_epochs=1, num_workers=0,
+        test_epochs=1, data_augmentation=False, conditioning=[], resume=None, start_epoch=0,
+        ema_decay=0.9999, augment_noise=0, n_stability_samples=4, normalize_factors=[1, 4, 10],
+        remove_h=False, include_charges=(dataset == "qm9"), visualize_every_batch=1e8,
+        normalization_factor=1, aggregation_method="sum", cuda=False, context_node_nf=0, current_epoch=0,
+    )
+    if dataset == "geom":
+        a.update(filter_molecule_size=None, sequential=False)
+    if flavour == "unigem":
+        a.update(model="DGAP", property_pred=1, atom_type_pred=1, branch_layers_num=1,
+                 target_property="lumo", sep_noisy_node=1, use_prop_pred=1, prediction_threshold_t=10,
+                 freeze_gradient=False, bfn_schedule=0, bfn_str=0, optimal_sampling=0, finetune=False)
+    a.update(overrides)
+    return argparse.Namespace(**a)
+
+
+def build_model(checkout, args, *, seed: int = 0, flavour: str = "edm"):
+    """Build ``args``'s model with the checkout's own ``qm9.models.get_model`` (random weights
+    from ``torch.manual_seed(seed)``); returns ``(model, nodes_dist, dataset_info)``.  What the
+    upstream prints while building (its whole noise schedule) is dropped."""
+    import torch
+    from stomax_adapters._upstream import import_checkout, install_stubs
+
+    from ._log import upstream_output
+
+    if flavour == "unigem":
+        install_stubs()
+    with upstream_output(os.devnull, "build"):  # importing and building print the schedule
+        models, datasets_config = import_checkout(checkout, ["qm9.models", "configs.datasets_config"])
+        info = datasets_config.get_dataset_info(args.dataset, args.remove_h)
+        torch.manual_seed(seed)
+        model, nodes_dist, _ = models.get_model(args, torch.device("cpu"), info, None)
+    model.eval()
+    return model, nodes_dist, info
+
+
+def save_model_dir(model, args, out, ema_model=None) -> Path:
+    """Write ``out/args.pickle`` + ``generative_model_ema.npy`` + ``generative_model.npy`` (torch.save
+    state dicts, the names ``eval_analyze.py`` loads)."""
+    import torch
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "args.pickle", "wb") as fh:
+        pickle.dump(args, fh)
+    torch.save((ema_model or model).state_dict(), out / "generative_model_ema.npy")
+    torch.save(model.state_dict(), out / "generative_model.npy")
+    return out
+
+
+def _qm9_batches(batch_size: int, seed: int, include_charges: bool):
+    """Endless random batches of QM9 training molecules in EDM's training format."""
+    import numpy as np
+    import torch
+
+    from .data.qm9 import load_split
+
+    d = load_split("train")
+    rng = np.random.default_rng(seed)
+    z = np.array([1, 6, 7, 8, 9])
+    while True:
+        idx = rng.choice(len(d["positions"]), size=batch_size, replace=False)
+        mask = torch.from_numpy(d["node_mask"][idx])
+        n = int(mask.sum(1).max())
+        mask = mask[:, :n]
+        x = torch.from_numpy(d["positions"][idx, :n]).float()
+        types = torch.from_numpy(d["atom_types"][idx, :n])
+        node_mask = mask.float().unsqueeze(2)
+        x = (x - (x * node_mask).sum(1, keepdim=True) / node_mask.sum(1, keepdim=True)) * node_mask
+        one_hot = torch.nn.functional.one_hot(types, 5).float() * node_mask
+        charges = torch.from_numpy(z)[types].float().unsqueeze(2) * node_mask if include_charges \
+            else torch.zeros(0)
+        edge = (node_mask * node_mask.transpose(1, 2)) * (1 - torch.eye(n)).unsqueeze(0)
+        yield x, {"categorical": one_hot, "integer": charges}, node_mask, edge.reshape(batch_size * n * n, 1)
+
+
+def train(checkout, model, nodes_dist, args, steps: int, *, batch_size: int = 32, lr: float = 1e-3,
+          seed: int = 0, progress: bool = True):
+    """A short training run with the checkout's own loss (``qm9.losses.compute_loss_and_nll``);
+    returns the list of losses.  EDM only."""
+    import torch
+    from tqdm.auto import tqdm
+    from stomax_adapters._upstream import import_checkout
+
+    (losses,) = import_checkout(checkout, ["qm9.losses"])
+    opt = torch.optim.Adam(model.parameters(), lr=lr, amsgrad=True)
+    batches = _qm9_batches(batch_size, seed, bool(args.include_charges))
+    torch.manual_seed(seed)
+    model.train()
+    out = []
+    for _ in tqdm(range(int(steps)), desc="training the demo model", unit="step", disable=not progress,
+                  dynamic_ncols=True):
+        x, h, node_mask, edge_mask = next(batches)
+        nll, _, _ = losses.compute_loss_and_nll(args, model, nodes_dist, x, h, node_mask, edge_mask, None)
+        opt.zero_grad()
+        nll.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        out.append(float(nll.detach()))
+    model.eval()
+    return out
+
+
+def write_demo_model(repo: str, checkout, out, *, train_steps: int = 0, nf: int = 32, n_layers: int = 2,
+                     seed: int = 0, datadir: str = "qm9/temp", batch_size: int = 128,
+                     progress: bool = True) -> dict:
+    """Write a demo model for ``repo`` (edm or unigem) built from ``checkout`` into ``out``.
+
+    ``datadir`` goes into ``args.pickle`` (where ``eval_analyze.py`` looks for
+    ``qm9/{train,valid,test}.npz``, relative to the directory it runs in); ``batch_size`` is the
+    batch of its NLL pass over the validation and test splits.  Returns what was written."""
+    repo = str(repo).lower()
+    if repo not in REPOS:
+        raise DemoError(f"--repo {repo!r}: demo models exist for {', '.join(REPOS)}")
+    root = Path(checkout).expanduser()
+    marker = root / "equivariant_diffusion" / "en_diffusion.py"
+    if not marker.is_file():
+        raise DemoError(f"--checkout {checkout}: not an {repo.upper()} checkout (no "
+                        f"equivariant_diffusion/en_diffusion.py); pass the repository root")
+    if train_steps and repo != "edm":
+        raise DemoError("--train-steps: brief training is implemented for EDM; "
+                        f"a {repo} demo model has random weights (drop --train-steps)")
+    args = tiny_args(repo, nf=nf, n_layers=n_layers, exp_name="stomax_demo", datadir=str(datadir),
+                     batch_size=int(batch_size))
+    model, nodes_dist, _ = build_model(root, args, seed=seed, flavour=repo)
+    losses = train(root, model, nodes_dist, args, train_steps, seed=seed, progress=progress) if train_steps else []
+    path = save_model_dir(model, args, out)
+    n_params = sum(p.numel() for p in model.parameters())
+    return {"out": path, "repo": repo, "parameters": n_params, "train_steps": int(train_steps),
+            "losses": losses, "files": sorted(p.name for p in path.iterdir())}
+
+
+try:
+    import click
+except ImportError:  # pragma: no cover - click is a dependency
+    click = None
+
+if click is not None:
+    @click.command("demo-model", context_settings={"help_option_names": ["-h", "--help"]})
+    @click.option("--repo", type=click.Choice(REPOS), required=True, help="Which upstream codebase.")
+    @click.option("--checkout", type=click.Path(file_okay=False, exists=True), default=None,
+                  help="The upstream repository root [default: $STOMAX_<REPO>_REPO].")
+    @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
+                  help="Model directory to write (args.pickle, generative_model_ema.npy, generative_model.npy).")
+    @click.option("--train-steps", type=click.IntRange(min=0), default=0, show_default=True,
+                  help="Train this many steps on QM9 with the checkout's own loss (EDM; ~0.1 s a step on "
+                       "a CPU); 0 = random weights.")
+    @click.option("--nf", type=click.IntRange(min=1), default=32, show_default=True, help="Hidden features.")
+    @click.option("--layers", "n_layers", type=click.IntRange(min=1), default=2, show_default=True,
+                  help="EGNN layers.")
+    @click.option("--seed", type=int, default=0, show_default=True)
+    @click.option("--datadir", default="qm9/temp", show_default=True,
+                  help="args.datadir: where eval_analyze.py reads qm9/{train,valid,test}.npz, relative to "
+                       "the directory it runs in (write them with stomax data qm9 --edm-layout --out DATADIR).")
+    @click.option("--progress/--no-progress", default=True, show_default=True)
+    def demo_command(repo, checkout, out_dir, train_steps, nf, n_layers, seed, datadir, progress):
+        """Write a small EDM / UniGEM model (random or briefly trained weights) in the upstream's own
+        output layout, built with the checkout's own code, to try `stomax patch` with the upstream's
+        eval_analyze.py or `stomax bench --model edm:OUT`.  Its molecules are not meant to be good."""
+        import os
+
+        if checkout is None:
+            var = f"STOMAX_{repo.upper()}_REPO"
+            checkout = os.environ.get(var)
+            if not checkout:
+                raise click.UsageError(f"--checkout DIR is needed (or set {var}): the {repo} repository root")
+        try:
+            res = write_demo_model(repo, checkout, out_dir, train_steps=train_steps, nf=nf, n_layers=n_layers,
+                                   seed=seed, datadir=datadir, progress=progress)
+        except StomaxError as exc:
+            raise click.ClickException(str(exc)) from exc
+        how = (f"trained {res['train_steps']} steps (loss {res['losses'][0]:.3f} -> {res['losses'][-1]:.3f})"
+               if res["train_steps"] else "random weights")
+        click.echo(f"wrote a {repo} demo model ({res['parameters']:,} parameters, {how}) to {res['out']}: "
+                   f"{', '.join(res['files'])}")
+        click.echo(f"try: stomax bench --model {repo}:{res['out']} --checkout {checkout} --n-samples 10 --steps 50")
