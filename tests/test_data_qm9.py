@@ -125,10 +125,14 @@ def test_data_cli_writes_and_reuses(tmp_path):
     r = CliRunner().invoke(data_group, ["qm9", "--out", str(tmp_path), "--edm-layout", "--split", "test",
                                         "--no-smiles"])
     assert r.exit_code == 0, r.output
-    assert (tmp_path / "qm9" / "test.npz").exists() and (tmp_path / "qm9_test.npz").exists()
-    r2 = CliRunner().invoke(data_group, ["qm9", "--out", str(tmp_path), "--edm-layout", "--split", "test",
-                                         "--no-smiles"])
-    assert r2.exit_code == 0 and "kept" in r2.output
+    # the EDM layout alone (the 112 MB of stomax arrays only when asked), each file with its size
+    assert (tmp_path / "qm9" / "test.npz").exists() and not (tmp_path / "qm9_test.npz").exists()
+    mb = (tmp_path / "qm9" / "test.npz").stat().st_size / 1e6
+    assert f"written  {mb:7.1f} MB  {tmp_path / 'qm9' / 'test.npz'}" in r.output
+    assert f"{mb:.1f} MB written" in r.output
+    r2 = CliRunner().invoke(data_group, ["qm9", "--out", str(tmp_path), "--edm-layout", "--arrays", "--split",
+                                         "test", "--no-smiles"])
+    assert r2.exit_code == 0 and "kept" in r2.output and (tmp_path / "qm9_test.npz").exists()
     from stomax.evaluate.io import read_molecules
 
     d = read_molecules(tmp_path / "qm9_test.npz")

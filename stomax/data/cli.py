@@ -1,6 +1,7 @@
 """``stomax data``: datasets in the layouts stomax and the upstream codebases read."""
 from __future__ import annotations
 
+import os
 import time
 
 import click
@@ -15,28 +16,37 @@ def data_group():
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Output directory.  With --edm-layout use CHECKOUT/qm9/temp for an EDM or UniGEM checkout.")
 @click.option("--edm-layout", is_flag=True,
-              help="Also write OUT/qm9/{train,valid,test}.npz (EDM, UniGEM, GeoBFN) and OUT/qm9_smiles.pickle (EDM's novelty reference).")
+              help="Also write OUT/qm9/{train,valid,test}.npz (EDM, UniGEM, GeoBFN; about 110 MB) and "
+                   "OUT/qm9_smiles.pickle (EDM's novelty reference, about 4 MB).")
+@click.option("--arrays/--no-arrays", default=None,
+              help="Write OUT/qm9_<split>.npz molecule arrays for stomax eval (about 112 MB) "
+                   "[default: yes, except with --edm-layout].")
 @click.option("--split", "splits", multiple=True, type=click.Choice(["train", "valid", "test"]),
               help="Only these splits (default: all three).")
 @click.option("--no-smiles", is_flag=True, help="With --edm-layout: skip qm9_smiles.pickle (it takes ~20 s).")
 @click.option("--force", is_flag=True, help="Rewrite files even if up to date.")
-def qm9_command(out_dir, edm_layout, splits, no_smiles, force):
+def qm9_command(out_dir, edm_layout, arrays, splits, no_smiles, force):
     """QM9 (130,831 molecules) with EDM's 100,000 / 17,748 / 13,083 split."""
     from stomax.data import qm9
 
     splits = splits or qm9.SPLITS
     t0 = time.time()
-    res = qm9.write_arrays(out_dir, splits, force=force)
+    res = qm9.write_arrays(out_dir, splits, force=force) if (arrays if arrays is not None else not edm_layout) else {}
     if edm_layout:
         res.update({f"edm:{k}": v for k, v in
                     qm9.write_edm_layout(out_dir, splits, smiles=not no_smiles, force=force).items()})
+    total = {"written": 0, "kept": 0}
     for key, (path, what) in res.items():
-        click.echo(f"{what:8s} {path}")
+        size = os.path.getsize(path)
+        total[what] = total.get(what, 0) + size
+        note = "  (EDM's novelty reference: the SMILES of the train split)" if key == "edm:smiles" else ""
+        click.echo(f"{what:8s} {size / 1e6:7.1f} MB  {path}{note}")
     if edm_layout:
-        click.echo("EDM / UniGEM: use --out CHECKOUT/qm9/temp (they read qm9/temp/qm9/*.npz and "
-                   "qm9/temp/qm9_smiles.pickle from the checkout root).  GeoBFN: set dataset.datadir to "
-                   f"{out_dir}/qm9.")
-    click.echo(f"done in {time.time() - t0:.1f} s")
+        click.echo("EDM / UniGEM read qm9/temp/qm9/*.npz and qm9/temp/qm9_smiles.pickle relative to the "
+                   "directory their scripts run in: use --out CHECKOUT/qm9/temp, or a qm9/temp in the "
+                   f"directory you run them from.  GeoBFN: set dataset.datadir to {out_dir}/qm9.")
+    click.echo(f"done in {time.time() - t0:.1f} s: {total['written'] / 1e6:.1f} MB written, "
+               f"{total['kept'] / 1e6:.1f} MB already up to date, in {os.path.abspath(out_dir)}")
 
 
 @data_group.command("row")

@@ -122,6 +122,11 @@ def _parse_csvs() -> dict[str, np.ndarray]:
     csv.field_size_limit(1 << 30)
     index, nat, charges, pos, omega1 = [], [], [], [], []
     props = {k: [] for k in _PROPERTY_COLUMNS}
+    from tqdm.auto import tqdm
+
+    # first call only (then cached): ~15 s, so show progress where a terminal is attached
+    bar = tqdm(total=N_MOLECULES, desc="parsing QM9 from qm9pack (first use only; cached after)",
+               unit="mol", unit_scale=True, disable=None, dynamic_ncols=True, leave=False)
     for path in _csv_files():
         with open(path, newline="") as f:
             reader = csv.reader(f)
@@ -144,6 +149,8 @@ def _parse_csvs() -> dict[str, np.ndarray]:
                 omega1.append(float(freqs.max()) if freqs.size else 0.0)
                 for k, c in pcols.items():
                     props[k].append(_parse_float(row[c]))
+                bar.update(1)
+    bar.close()
     order = np.argsort(np.asarray(index), kind="stable")
     M = len(index)
     P = np.zeros((M, MAX_ATOMS, 3), dtype=np.float64)
