@@ -146,14 +146,24 @@ def train(checkout, model, nodes_dist, args, steps: int, *, batch_size: int = 32
     return out
 
 
-def write_demo_model(repo: str, checkout, out, *, train_steps: int = 0, nf: int = 32, n_layers: int = 2,
-                     seed: int = 0, datadir: str = "qm9/temp", batch_size: int = 128,
-                     progress: bool = True) -> dict:
+#: training steps of the EDM demo by default: random EDM weights are chaotic (|eps_hat| ~ 1e4),
+#: StoMax's larger early variance then overflows within 1000 steps; 25 steps already tame it
+DEMO_TRAIN_STEPS = 100
+#: eval_analyze.py's NLL pass reads only the molecules with this many atoms (27 validation, 21
+#: test molecules) instead of all 30,831 (seven minutes on a CPU); 0 = all
+DEMO_FILTER_N_ATOMS = 9
+
+
+def write_demo_model(repo: str, checkout, out, *, train_steps: int | None = None, nf: int = 32,
+                     n_layers: int = 2, seed: int = 0, datadir: str = "qm9/temp", batch_size: int = 128,
+                     filter_n_atoms: int = DEMO_FILTER_N_ATOMS, progress: bool = True) -> dict:
     """Write a demo model for ``repo`` (edm or unigem) built from ``checkout`` into ``out``.
 
+    ``train_steps``: None = :data:`DEMO_TRAIN_STEPS` for EDM, 0 (random weights) for UniGEM.
     ``datadir`` goes into ``args.pickle`` (where ``eval_analyze.py`` looks for
-    ``qm9/{train,valid,test}.npz``, relative to the directory it runs in); ``batch_size`` is the
-    batch of its NLL pass over the validation and test splits.  Returns what was written."""
+    ``qm9/{train,valid,test}.npz``, relative to the directory it runs in); ``batch_size`` and
+    ``filter_n_atoms`` (EDM's own option; 0 = None) shape its NLL pass over the validation and
+    test splits (sampling does not depend on them).  Returns what was written."""
     repo = str(repo).lower()
     if repo not in REPOS:
         raise DemoError(f"--repo {repo!r}: demo models exist for {', '.join(REPOS)}")
@@ -162,11 +172,13 @@ def write_demo_model(repo: str, checkout, out, *, train_steps: int = 0, nf: int 
     if not marker.is_file():
         raise DemoError(f"--checkout {checkout}: not an {repo.upper()} checkout (no "
                         f"equivariant_diffusion/en_diffusion.py); pass the repository root")
+    if train_steps is None:
+        train_steps = DEMO_TRAIN_STEPS if repo == "edm" else 0
     if train_steps and repo != "edm":
         raise DemoError("--train-steps: brief training is implemented for EDM; "
                         f"a {repo} demo model has random weights (drop --train-steps)")
     args = tiny_args(repo, nf=nf, n_layers=n_layers, exp_name="stomax_demo", datadir=str(datadir),
-                     batch_size=int(batch_size))
+                     batch_size=int(batch_size), filter_n_atoms=int(filter_n_atoms) or None)
     model, nodes_dist, _ = build_model(root, args, seed=seed, flavour=repo)
     losses = train(root, model, nodes_dist, args, train_steps, seed=seed, progress=progress) if train_steps else []
     path = save_model_dir(model, args, out)
@@ -187,9 +199,13 @@ if click is not None:
                   help="The upstream repository root [default: $STOMAX_<REPO>_REPO].")
     @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
                   help="Model directory to write (args.pickle, generative_model_ema.npy, generative_model.npy).")
-    @click.option("--train-steps", type=click.IntRange(min=0), default=0, show_default=True,
-                  help="Train this many steps on QM9 with the checkout's own loss (EDM; ~0.1 s a step on "
-                       "a CPU); 0 = random weights.")
+    @click.option("--train-steps", type=click.IntRange(min=0), default=None,
+                  help=f"Train this many steps on QM9 with the checkout's own loss (EDM; ~0.1 s a step on "
+                       f"a CPU); 0 = random weights [default: {DEMO_TRAIN_STEPS} for edm (random EDM "
+                       f"weights overflow under StoMax), 0 for unigem].")
+    @click.option("--filter-n-atoms", type=click.IntRange(min=0), default=DEMO_FILTER_N_ATOMS, show_default=True,
+                  help="EDM's args.filter_n_atoms: eval_analyze.py's NLL pass reads only the molecules of "
+                       "this size (seconds instead of minutes on a CPU); 0 = all.  Sampling is unaffected.")
     @click.option("--nf", type=click.IntRange(min=1), default=32, show_default=True, help="Hidden features.")
     @click.option("--layers", "n_layers", type=click.IntRange(min=1), default=2, show_default=True,
                   help="EGNN layers.")
@@ -198,7 +214,7 @@ if click is not None:
                   help="args.datadir: where eval_analyze.py reads qm9/{train,valid,test}.npz, relative to "
                        "the directory it runs in (write them with stomax data qm9 --edm-layout --out DATADIR).")
     @click.option("--progress/--no-progress", default=True, show_default=True)
-    def demo_command(repo, checkout, out_dir, train_steps, nf, n_layers, seed, datadir, progress):
+    def demo_command(repo, checkout, out_dir, train_steps, filter_n_atoms, nf, n_layers, seed, datadir, progress):
         """Write a small EDM / UniGEM model (random or briefly trained weights) in the upstream's own
         output layout, built with the checkout's own code, to try `stomax patch` with the upstream's
         eval_analyze.py or `stomax bench --model edm:OUT`.  Its molecules are not meant to be good."""
@@ -211,11 +227,15 @@ if click is not None:
                 raise click.UsageError(f"--checkout DIR is needed (or set {var}): the {repo} repository root")
         try:
             res = write_demo_model(repo, checkout, out_dir, train_steps=train_steps, nf=nf, n_layers=n_layers,
-                                   seed=seed, datadir=datadir, progress=progress)
+                                   seed=seed, datadir=datadir, filter_n_atoms=filter_n_atoms,
+                                   progress=progress)
         except StomaxError as exc:
             raise click.ClickException(str(exc)) from exc
         how = (f"trained {res['train_steps']} steps (loss {res['losses'][0]:.3f} -> {res['losses'][-1]:.3f})"
                if res["train_steps"] else "random weights")
         click.echo(f"wrote a {repo} demo model ({res['parameters']:,} parameters, {how}) to {res['out']}: "
                    f"{', '.join(res['files'])}")
-        click.echo(f"try: stomax bench --model {repo}:{res['out']} --checkout {checkout} --n-samples 10 --steps 50")
+        click.echo(f"try: stomax bench --model {repo}:{res['out']} --checkout {checkout} --n-samples 10 --steps 50\n"
+                   f" or: stomax patch --repo {repo} --path {checkout} --sampler stomax, then the checkout's own "
+                   f"python eval_analyze.py --model_path {res['out']} --n_samples 10 (from a directory with "
+                   f"{datadir}/qm9/*.npz: stomax data qm9 --edm-layout --out {datadir})")

@@ -1,0 +1,110 @@
+"""``stomax demo-model`` and the README's demo walk-through.
+
+The walk-through test runs the README's fenced block (the one after the ``demo walk-through``
+marker) with bash, as written, on a fresh clone of ``$STOMAX_EDM_REPO`` (a copy made a git
+repository when the checkout is not one), in a fresh work directory: QM9 files, demo model,
+``stomax patch``, the checkout's own ``eval_analyze.py`` (the banner must show), ``stomax
+unpatch``, and ``git status`` must print nothing."""
+from __future__ import annotations
+
+import os
+import pickle
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from conftest import upstream_repo
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _walkthrough_block() -> str:
+    text = README.read_text()
+    m = re.search(r"<!-- demo walk-through[^>]*-->\s*```bash\n(.*?)```", text, re.S)
+    assert m, "README.md lost its demo walk-through block"
+    return m.group(1)
+
+
+def _git(root, *args):
+    return subprocess.run(["git", "-c", "user.email=t@t", "-c", "user.name=t", *args], cwd=root, check=True,
+                          capture_output=True, text=True).stdout
+
+
+def _fresh_clone(src: Path, dst: Path) -> Path:
+    if (src / ".git").exists():
+        subprocess.run(["git", "clone", "-q", str(src), str(dst)], check=True, capture_output=True)
+    else:
+        shutil.copytree(src, dst, ignore=shutil.ignore_patterns("__pycache__"))
+        _git(dst, "init", "-q")
+        _git(dst, "add", "-A")
+        _git(dst, "commit", "-qm", "upstream copy")
+    return dst
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_readme_demo_walkthrough_on_a_fresh_edm_clone(tmp_path):
+    src = upstream_repo("edm")
+    clone = _fresh_clone(src, tmp_path / "edm")
+    assert _git(clone, "status", "--porcelain") == ""
+    env = dict(os.environ, STOMAX_EDM_REPO=str(clone), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    env.pop("STOMAX_PATCH", None)
+    # `stomax` is this interpreter's stomax (the console script may belong to another install)
+    script = f'set -euo pipefail\nstomax() {{ "{sys.executable}" -m stomax "$@"; }}\n' + _walkthrough_block()
+    res = subprocess.run(["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True,
+                         timeout=900)
+    out = res.stdout + res.stderr
+    print("\n".join(ln for ln in out.splitlines() if ln.startswith(("stomax:", "wrote", "patched", "restored",
+                                                                     "Overview"))))
+    assert res.returncode == 0, out[-4000:]
+    assert "stomax: edm EnVariationalDiffusion samples with stomax" in res.stderr
+    assert "wrote a edm demo model (20,690 parameters, trained 100 steps" in res.stdout
+    assert re.search(r"Overview: val nll \S+ test nll \S+ \{'mol_stable'", res.stdout)
+    assert "restored" in res.stdout
+    model = tmp_path / "demo" / "outputs" / "demo"
+    assert sorted(p.name for p in model.iterdir()) == ["args.pickle", "eval_log.txt", "generative_model.npy",
+                                                       "generative_model_ema.npy"]
+    # the last command of the block, `git status --short`, printed nothing; and it is clean now
+    assert res.stdout.rstrip().splitlines()[-1].startswith("restored")
+    assert _git(clone, "status", "--porcelain") == ""
+
+
+def test_demo_model_refuses_what_it_cannot_build(tmp_path):
+    from stomax.demo import demo_command
+
+    r = CliRunner().invoke(demo_command, ["--repo", "edm", "--checkout", str(tmp_path), "--out", str(tmp_path / "m")])
+    assert r.exit_code != 0 and "not an EDM checkout (no equivariant_diffusion/en_diffusion.py)" in r.output
+    assert "Traceback" not in r.output and not (tmp_path / "m").exists()
+    fake = tmp_path / "unigem" / "equivariant_diffusion"
+    fake.mkdir(parents=True)
+    (fake / "en_diffusion.py").write_text("")
+    r = CliRunner().invoke(demo_command, ["--repo", "unigem", "--checkout", str(tmp_path / "unigem"),
+                                          "--out", str(tmp_path / "m"), "--train-steps", "5"])
+    assert r.exit_code != 0 and "brief training is implemented for EDM" in r.output
+    r = CliRunner().invoke(demo_command, ["--repo", "edm", "--out", str(tmp_path / "m")],
+                           env={"STOMAX_EDM_REPO": ""})
+    assert r.exit_code != 0 and "--checkout DIR is needed (or set STOMAX_EDM_REPO)" in r.output
+
+
+@pytest.mark.integration
+def test_demo_model_loads_in_the_upstream_layout(tmp_path):
+    """Random weights (no training): the files eval_analyze.py loads, with its own names."""
+    import torch
+    from stomax.demo import write_demo_model
+
+    src = upstream_repo("edm")
+    res = write_demo_model("edm", src, tmp_path / "m", train_steps=0, progress=False)
+    assert res["files"] == ["args.pickle", "generative_model.npy", "generative_model_ema.npy"]
+    with open(tmp_path / "m" / "args.pickle", "rb") as fh:
+        args = pickle.load(fh)
+    assert args.nf == 32 and args.n_layers == 2 and args.filter_n_atoms == 9 and args.datadir == "qm9/temp"
+    state = torch.load(tmp_path / "m" / "generative_model_ema.npy", weights_only=True)
+    assert sum(v.numel() for v in state.values() if v.is_floating_point()) >= res["parameters"]
+    from stomax_adapters._upstream import forget_checkout
+
+    forget_checkout(src)
