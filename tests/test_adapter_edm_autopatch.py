@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from stomax import demo
 from stomax_adapters import _upstream
 
 pytestmark = pytest.mark.integration
@@ -96,9 +97,9 @@ def checkout(tmp_path_factory):
     with open(root / "qm9" / "temp" / "qm9_smiles.pickle", "wb") as fh:
         pickle.dump(["C", "CC", "CO", "C=O", "N"], fh)  # novelty reference: any list of SMILES
     model_dir = root.parent / "model"
-    args = _upstream.tiny_args("edm", timesteps=40, batch_size=8)
-    model, _, _ = _upstream.build_model(root, args, seed=0)
-    _upstream.save_model_dir(model, args, model_dir)
+    args = demo.tiny_args("edm", timesteps=40, batch_size=8)
+    model, _, _ = demo.build_model(root, args, seed=0)
+    demo.save_model_dir(model, args, model_dir)
     yield root, model_dir
     _upstream.forget_checkout(root)
 

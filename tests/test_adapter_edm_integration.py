@@ -14,6 +14,7 @@ import stomax
 import stomax.grid
 import stomax.plugins
 from stomax.noise import remove_mean
+from stomax import demo
 from stomax_adapters import _upstream
 from stomax_adapters import edm as edm_mod
 
@@ -65,7 +66,7 @@ def edm(request):
     from conftest import upstream_repo
 
     root = upstream_repo("edm")
-    model, nodes_dist, info = _upstream.build_model(root, _upstream.tiny_args("edm", timesteps=1000))
+    model, nodes_dist, info = demo.build_model(root, demo.tiny_args("edm", timesteps=1000))
     yield root, model, nodes_dist, info
     _upstream.forget_checkout(root)  # later tests importing `qm9` must not get this copy by accident
 
@@ -142,7 +143,7 @@ def test_other_samplers_per_step_are_the_family_formula(edm, name):
 def test_default_full_chain_tamed_matches_native(edm):
     _, model, _, _ = edm
     root = edm[0]
-    m, _, _ = _upstream.build_model(root, _upstream.tiny_args("edm", timesteps=1000), seed=1)
+    m, _, _ = demo.build_model(root, demo.tiny_args("edm", timesteps=1000), seed=1)
     tame(m)
     nm, em = batch()
     torch.manual_seed(4)
@@ -185,7 +186,7 @@ def test_n_steps_option_stays_on_the_lattice(edm):
 
 def test_geom_style_model_without_charges(edm):
     root = edm[0]
-    m, _, info = _upstream.build_model(root, _upstream.tiny_args("edm", "geom", timesteps=20))
+    m, _, info = demo.build_model(root, demo.tiny_args("edm", "geom", timesteps=20))
     assert not m.include_charges and m.in_node_nf == len(info["atom_decoder"])
     nm, em = batch()
     torch.manual_seed(0)
@@ -204,9 +205,9 @@ def test_geom_style_model_without_charges(edm):
 
 def test_bench_methods_on_an_upstream_model_dir(edm, tmp_path):
     root = edm[0]
-    args = _upstream.tiny_args("edm", timesteps=20)
-    m, _, _ = _upstream.build_model(root, args, seed=3)
-    _upstream.save_model_dir(m, args, tmp_path / "model")
+    args = demo.tiny_args("edm", timesteps=20)
+    m, _, _ = demo.build_model(root, args, seed=3)
+    demo.save_model_dir(m, args, tmp_path / "model")
     ad = edm_mod.ADAPTER
     loaded = ad.load_model(tmp_path / "model", checkout=root)
     for k, v in m.state_dict().items():
@@ -230,7 +231,7 @@ def test_n_steps_500_equals_edms_own_strided_sampler(edm):
     """``n_steps=500`` on T=1000 is the strided lattice grid: it reproduces EDM run with
     ``model.T = 500`` (its own 500-step sampler on the 1000-entry table)."""
     root = edm[0]
-    m, _, _ = _upstream.build_model(root, _upstream.tiny_args("edm", timesteps=1000), seed=1)
+    m, _, _ = demo.build_model(root, demo.tiny_args("edm", timesteps=1000), seed=1)
     tame(m)
     nm, em = batch()
     m.T = 500

@@ -24,16 +24,16 @@ B, N = 2, 5
 @pytest.fixture(scope="module")
 def models():
     from conftest import upstream_repo
-    from stomax_adapters import _upstream
+    from stomax import demo
 
     repo = upstream_repo("unigem")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     out = {}
     for head in (1, 0):  # with UniGEM's atom-type head (+ property head), and the charge BFN
-        args = _upstream.tiny_args("unigem", nf=16, n_layers=2, bfn_schedule=1, atom_type_pred=head,
-                                   property_pred=head)
-        out[head] = _upstream.build_model(repo, args, flavour="unigem")[0]
+        args = demo.tiny_args("unigem", nf=16, n_layers=2, bfn_schedule=1, atom_type_pred=head,
+                              property_pred=head)
+        out[head] = demo.build_model(repo, args, flavour="unigem")[0]
     yield out
     torch.set_num_threads(threads)
 
@@ -159,12 +159,12 @@ def test_sample_molecules_bfn(models, tmp_path):
     arrays in the bench format, every molecule of each batch kept, batch-independent seeds."""
     import numpy as np
 
-    from stomax_adapters import _upstream
+    from stomax import demo
     from stomax_adapters.unigem import ADAPTER
 
     m = models[1]
-    args = _upstream.tiny_args("unigem", nf=16, n_layers=2, bfn_schedule=1)
-    _upstream.save_model_dir(m, args, tmp_path / "model")
+    args = demo.tiny_args("unigem", nf=16, n_layers=2, bfn_schedule=1)
+    demo.save_model_dir(m, args, tmp_path / "model")
     from conftest import upstream_repo
     loaded = ADAPTER.load_model(tmp_path / "model", checkout=upstream_repo("unigem"))
     s = stomax.sampler("stomax", rng="per_molecule", seed=1)

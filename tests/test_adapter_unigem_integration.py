@@ -16,6 +16,7 @@ import torch
 import stomax
 import stomax.grid
 import stomax.plugins
+from stomax import demo
 from stomax_adapters import _upstream
 from stomax_adapters import unigem as unigem_mod
 from test_adapter_edm_integration import batch, random_zt, rel, tame
@@ -33,7 +34,7 @@ def unigem():
     from conftest import upstream_repo
 
     root = upstream_repo("unigem")
-    model, nodes_dist, info = _upstream.build_model(root, _upstream.tiny_args("unigem"), flavour="unigem")
+    model, nodes_dist, info = demo.build_model(root, demo.tiny_args("unigem"), flavour="unigem")
     yield root, model
     _upstream.forget_checkout(root)  # EDM and UniGEM share top-level names (qm9, egnn, ...)
 
@@ -87,7 +88,7 @@ def test_per_step_matches_unigem(unigem, dtype, mode):
 def test_full_chain_tamed_matches_unigem(unigem, mode):
     root, _ = unigem
     name, params = SAMPLERS[mode]
-    m, _, _ = _upstream.build_model(root, _upstream.tiny_args("unigem"), seed=2, flavour="unigem")
+    m, _, _ = demo.build_model(root, demo.tiny_args("unigem"), seed=2, flavour="unigem")
     tame(m)
     m.optimal_sampling = int(mode == "optimal")
     m.T = 200  # UniGEM's own strided loop (200 divides 1000): keeps the suite fast
@@ -107,7 +108,7 @@ def test_full_chain_tamed_matches_unigem(unigem, mode):
 
 def test_stomax_sde_differs_from_unigems_approximation(unigem):
     root, _ = unigem
-    m, _, _ = _upstream.build_model(root, _upstream.tiny_args("unigem", timesteps=1000), seed=2,
+    m, _, _ = demo.build_model(root, demo.tiny_args("unigem", timesteps=1000), seed=2,
                                     flavour="unigem")
     tame(m)
     m.T = 50
@@ -147,9 +148,9 @@ def test_n_steps_keeps_the_branch_switch(unigem):
 
 def test_bench_methods(unigem, tmp_path):
     root, _ = unigem
-    args = _upstream.tiny_args("unigem", timesteps=10)
-    m, _, _ = _upstream.build_model(root, args, seed=3, flavour="unigem")
-    _upstream.save_model_dir(m, args, tmp_path / "model")
+    args = demo.tiny_args("unigem", timesteps=10)
+    m, _, _ = demo.build_model(root, args, seed=3, flavour="unigem")
+    demo.save_model_dir(m, args, tmp_path / "model")
     ad = unigem_mod.ADAPTER
     loaded = ad.load_model(tmp_path / "model", checkout=root)
     res = ad.sample_molecules(loaded, 3, stomax.sampler("stomax", var="unigem_accurate"), batch_size=3)
