@@ -22,7 +22,7 @@ from pathlib import Path
 
 from .errors import StomaxError
 
-REPOS = ("edm", "unigem")
+REPOS = ("edm", "unigem", "geobfn")
 
 
 class DemoError(StomaxError, ValueError):
@@ -167,6 +167,11 @@ def write_demo_model(repo: str, checkout, out, *, train_steps: int | None = None
     repo = str(repo).lower()
     if repo not in REPOS:
         raise DemoError(f"--repo {repo!r}: demo models exist for {', '.join(REPOS)}")
+    if repo == "geobfn":
+        if train_steps:
+            raise DemoError("--train-steps: brief training is implemented for EDM; a geobfn demo model "
+                            "has random weights (drop --train-steps)")
+        return write_geobfn_demo(checkout, out, hidden_nf=nf, n_layers=n_layers, seed=seed)
     root = Path(checkout).expanduser()
     marker = root / "equivariant_diffusion" / "en_diffusion.py"
     if not marker.is_file():
@@ -185,6 +190,56 @@ def write_demo_model(repo: str, checkout, out, *, train_steps: int | None = None
     n_params = sum(p.numel() for p in model.parameters())
     return {"out": path, "repo": repo, "parameters": n_params, "train_steps": int(train_steps),
             "losses": losses, "files": sorted(p.name for p in path.iterdir())}
+
+
+def write_geobfn_demo(checkout, out, *, hidden_nf: int = 32, n_layers: int = 2, seed: int = 0,
+                      exp_name: str = "demo") -> dict:
+    """A random-weight GeoBFN model in the layout its ``geobfn_train.py --test`` and stomax's
+    geobfn adapter read: ``OUT/logs/<$LOGNAME>_geobfn/<exp_name>/checkpoints/last.ckpt`` (a
+    Lightning checkpoint whose ``state_dict`` holds the ``dynamics.*`` weights) with its
+    ``config.yaml`` beside it, plus ``OUT/bfn4molgen_demo.yaml``: the checkout's own
+    ``configs/bfn4molgen.yaml`` with the demo's ``hidden_nf`` / ``n_layers`` (GeoBFN's script
+    takes the network size from its config file)."""
+    import re
+
+    import torch
+    import yaml
+    from stomax_adapters import geobfn
+
+    from ._log import upstream_output
+
+    root = Path(checkout).expanduser()
+    cfg_file = root / "configs" / "bfn4molgen.yaml"
+    if not (root / "core" / "model" / "bfn" / "bfn_base.py").is_file() or not cfg_file.is_file():
+        raise DemoError(f"--checkout {checkout}: not a GeoBFN checkout (no core/model/bfn/bfn_base.py or "
+                        "configs/bfn4molgen.yaml); pass the repository root")
+    base = geobfn._read_upstream_config(root)
+    dyn = dict(base.get("dynamics") or {})
+    dyn.update(hidden_nf=int(hidden_nf), n_layers=int(n_layers))
+    with upstream_output(os.devnull, "import GeoBFN"):
+        mod = geobfn.import_bfn_base(root)
+    torch.manual_seed(seed)
+    model = geobfn.build_model(
+        mod.bfn4MolEGNN, int(dyn.get("in_node_nf", 16)), int(hidden_nf), n_layers=int(n_layers),
+        sigma1_coord=float(dyn.get("sigma1_coord", 0.001)), sigma1_charges=float(dyn.get("sigma1_charges", 0.15)),
+        bins=int(dyn.get("bins", 9)), beta1=float(dyn.get("beta1", 2.0)),
+        sample_steps=int(dyn.get("sample_steps", 1000)), no_diff_coord=bool(dyn.get("no_diff_coord", False)),
+        charge_discretised_loss=bool(dyn.get("charge_discretised_loss", True)),
+        charge_clamp=bool(dyn.get("charge_clamp", True)), t_min=float(dyn.get("t_min", 1e-4)))
+    out = Path(out)
+    exp_dir = out / "logs" / f"{os.environ.get('LOGNAME', '')}_geobfn" / exp_name  # as its config's !ENV
+    (exp_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+    ckpt = exp_dir / "checkpoints" / "last.ckpt"
+    torch.save({"state_dict": {f"dynamics.{k}": v for k, v in model.state_dict().items()},
+                "epoch": 0, "global_step": 0}, ckpt)
+    (exp_dir / "config.yaml").write_text(yaml.safe_dump({"dataset": base.get("dataset") or {}, "dynamics": dyn}))
+    text = cfg_file.read_text()
+    text = re.sub(r"(?m)^(\s*hidden_nf:\s*)\S+", rf"\g<1>{int(hidden_nf)}", text, count=1)
+    text = re.sub(r"(?m)^(\s*n_layers:\s*)\S+", rf"\g<1>{int(n_layers)}", text, count=1)
+    (out / "bfn4molgen_demo.yaml").write_text(text)
+    return {"out": exp_dir, "checkpoint": ckpt, "config_file": out / "bfn4molgen_demo.yaml", "repo": "geobfn",
+            "parameters": sum(p.numel() for p in model.parameters()), "train_steps": 0, "losses": [],
+            "files": ["checkpoints/last.ckpt", "config.yaml"]}
 
 
 try:
@@ -235,6 +290,13 @@ if click is not None:
                if res["train_steps"] else "random weights")
         click.echo(f"wrote a {repo} demo model ({res['parameters']:,} parameters, {how}) to {res['out']}: "
                    f"{', '.join(res['files'])}")
+        if repo == "geobfn":
+            click.echo(f"try: stomax bench --model geobfn:{res['out']} --checkout {checkout} --n-samples 10 --steps 50\n"
+                       f" or, from {out_dir} (with dataset/qm9/*.npz: stomax data qm9 --edm-layout --out dataset): "
+                       f"stomax run --repo geobfn --sampler stomax -- python {checkout}/geobfn_train.py "
+                       f"--config_file {res['config_file']} --test --no_wandb --exp_name demo --sample_steps 50 "
+                       f"--eval_data_num 10")
+            return
         click.echo(f"try: stomax bench --model {repo}:{res['out']} --checkout {checkout} --n-samples 10 --steps 50\n"
                    f" or: stomax patch --repo {repo} --path {checkout} --sampler stomax, then the checkout's own "
                    f"python eval_analyze.py --model_path {res['out']} --n_samples 10 (from a directory with "

@@ -108,3 +108,25 @@ def test_demo_model_loads_in_the_upstream_layout(tmp_path):
     from stomax_adapters._upstream import forget_checkout
 
     forget_checkout(src)
+
+
+@pytest.mark.integration
+def test_geobfn_demo_model_loads_and_samples_through_the_adapter(tmp_path):
+    """The GeoBFN demo layout (Lightning checkpoint + config.yaml under logs/<LOGNAME>_geobfn/EXP,
+    and the checkout's config with the demo's network size) is what stomax's geobfn adapter loads."""
+    import torch
+    from stomax.demo import write_demo_model
+    from stomax_adapters.geobfn import ADAPTER
+
+    src = upstream_repo("geobfn")
+    res = write_demo_model("geobfn", src, tmp_path, nf=16, n_layers=2)
+    assert res["checkpoint"] == tmp_path / "logs" / f"{os.environ.get('LOGNAME', '')}_geobfn" / "demo" / "checkpoints" / "last.ckpt"
+    cfg = res["config_file"].read_text()
+    assert re.search(r"(?m)^\s*hidden_nf:\s*16\s*$", cfg) and re.search(r"(?m)^\s*n_layers:\s*2\s*$", cfg)
+    state = torch.load(res["checkpoint"], weights_only=True)["state_dict"]
+    assert state and all(k.startswith("dynamics.") for k in state)
+    model = ADAPTER.load_model(res["out"], src)
+    import stomax
+
+    mols = ADAPTER.sample_molecules(model, 4, stomax.sampler("stomax", rng="per_molecule", seed=0), n_steps=10)
+    assert mols["positions"].shape[0] == 4 and torch.isfinite(torch.as_tensor(mols["positions"])).all()
