@@ -62,16 +62,17 @@ def tiny_args(flavour: str = "edm", dataset: str = "qm9", *, nf: int = 32, n_lay
 def build_model(checkout, args, *, seed: int = 0, flavour: str = "edm"):
     """Build ``args``'s model with the checkout's own ``qm9.models.get_model`` (random weights
     from ``torch.manual_seed(seed)``); returns ``(model, nodes_dist, dataset_info)``.  What the
-    upstream prints while building (its whole noise schedule) is dropped."""
+    upstream prints while it is imported and built (its whole noise schedule) is dropped.
+    ``flavour`` is kept for callers; UniGEM's missing compiled dependencies get the scoped
+    import-only stand-ins of :func:`stomax.compat.stand_ins` either way."""
     import torch
-    from stomax_adapters._upstream import import_checkout, install_stubs
 
     from ._log import upstream_output
+    from .compat import import_checkout, stand_ins
 
-    if flavour == "unigem":
-        install_stubs()
-    with upstream_output(os.devnull, "build"):  # importing and building print the schedule
-        models, datasets_config = import_checkout(checkout, ["qm9.models", "configs.datasets_config"])
+    with upstream_output(os.devnull, "build"):
+        with stand_ins():
+            models, datasets_config = import_checkout(checkout, ["qm9.models", "configs.datasets_config"])
         info = datasets_config.get_dataset_info(args.dataset, args.remove_h)
         torch.manual_seed(seed)
         model, nodes_dist, _ = models.get_model(args, torch.device("cpu"), info, None)
@@ -125,7 +126,8 @@ def train(checkout, model, nodes_dist, args, steps: int, *, batch_size: int = 32
     returns the list of losses.  EDM only."""
     import torch
     from tqdm.auto import tqdm
-    from stomax_adapters._upstream import import_checkout
+
+    from .compat import import_checkout
 
     (losses,) = import_checkout(checkout, ["qm9.losses"])
     opt = torch.optim.Adam(model.parameters(), lr=lr, amsgrad=True)

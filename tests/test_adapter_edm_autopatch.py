@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stomax import demo
-from stomax_adapters import _upstream
+from stomax import compat
+import upstream_models
 
 pytestmark = pytest.mark.integration
 
@@ -97,11 +97,11 @@ def checkout(tmp_path_factory):
     with open(root / "qm9" / "temp" / "qm9_smiles.pickle", "wb") as fh:
         pickle.dump(["C", "CC", "CO", "C=O", "N"], fh)  # novelty reference: any list of SMILES
     model_dir = root.parent / "model"
-    args = demo.tiny_args("edm", timesteps=40, batch_size=8)
-    model, _, _ = demo.build_model(root, args, seed=0)
-    demo.save_model_dir(model, args, model_dir)
+    args = upstream_models.tiny_args("edm", timesteps=40, batch_size=8)
+    model, _, _ = upstream_models.build_model(root, args, seed=0)
+    upstream_models.save_model_dir(model, args, model_dir)
     yield root, model_dir
-    _upstream.forget_checkout(root)
+    compat.forget_checkout(root)
 
 
 def _env():

@@ -105,7 +105,7 @@ def test_demo_model_loads_in_the_upstream_layout(tmp_path):
     assert args.nf == 32 and args.n_layers == 2 and args.filter_n_atoms == 9 and args.datadir == "qm9/temp"
     state = torch.load(tmp_path / "m" / "generative_model_ema.npy", weights_only=True)
     assert sum(v.numel() for v in state.values() if v.is_floating_point()) >= res["parameters"]
-    from stomax_adapters._upstream import forget_checkout
+    from stomax.compat import forget_checkout
 
     forget_checkout(src)
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from .grid import config_hash
 from ..evaluate.io import concat_arrays as merge_arrays  # noqa: F401 - the bench's name for it
-from .store import BenchStoreError, ShardRef, Store, sha256_file, write_json_atomic
+from .store import BenchStoreError, ShardRef, Store, damaged_message, sha256_file, write_json_atomic
 
 METRIC_KEYS = ("atom_stability", "mol_stability", "validity", "uniqueness", "valid_and_unique",
                "novelty", "n_molecules", "n_atoms", "dataset", "protocol", "stomax_version")
@@ -73,21 +73,15 @@ def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, proto
     for r, m in zip(done, manifests):  # also guards the cached scores below
         npz, _ = store.paths(r)
         if sha256_file(npz) != m.get("samples_sha256"):
-            raise BenchStoreError(f"{npz} does not match the sha256 its manifest records: the file "
-                                  "was changed after it was written; delete it and its .json to "
-                                  "resample it")
+            raise BenchStoreError(damaged_message(npz))
     cache_key = config_hash({"shas": [m["samples_sha256"] for m in manifests], "dataset": dataset,
                              "protocol": protocol, "reference": reference_id,
                              "version": _version()})
     cache = store.shard_dir(refs[0].row_key) / "metrics.json"
-    if cache.exists():
-        try:
-            cached = json.loads(cache.read_text())
-            if cached.get("cache_key") == cache_key and (
-                    molecules is None or (molecules[0].exists() and (not molecules[2] or molecules[1].exists()))):
-                return cached["result"]
-        except (ValueError, KeyError):
-            pass
+    cached = _cached(cache, cache_key, "result")
+    if cached is not None and (molecules is None or (molecules[0].exists()
+                                                     and (not molecules[2] or molecules[1].exists()))):
+        return cached
     by_seed: dict[int, list[dict]] = {}
     for r in done:
         arrays, _ = store.load_shard(r, verify=False)
@@ -112,6 +106,15 @@ def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, proto
     return result
 
 
+def _cached(path, key: str, field: str):
+    """``path``'s ``field`` if it was written for ``key`` (a cache file), else None."""
+    try:
+        cached = json.loads(path.read_text())
+        return cached[field] if cached.get("cache_key") == key else None
+    except (OSError, ValueError, KeyError, AttributeError):
+        return None
+
+
 def _version() -> str:
     import stomax
 
@@ -125,13 +128,9 @@ def data_row(store: Store, dataset: str, n: int, *, protocol: str, seed: int = 0
         return None
     cache = store.root / "data_row.json"
     key = config_hash({"dataset": dataset, "n": n, "protocol": protocol, "seed": seed, "version": _version()})
-    if cache.exists():
-        try:
-            cached = json.loads(cache.read_text())
-            if cached.get("cache_key") == key:
-                return cached["row"]
-        except (ValueError, KeyError):
-            pass
+    cached = _cached(cache, key, "row")
+    if cached is not None:
+        return cached
     try:
         from ..data.qm9 import load_split
 

@@ -27,25 +27,36 @@ def data_group():
 @click.option("--force", is_flag=True, help="Rewrite files even if up to date.")
 def qm9_command(out_dir, edm_layout, arrays, splits, no_smiles, force):
     """QM9 (130,831 molecules) with EDM's 100,000 / 17,748 / 13,083 split."""
+    from stomax._io import error_line
     from stomax.data import qm9
+    from stomax.errors import StomaxError
 
-    splits = splits or qm9.SPLITS
+    write_arrays = arrays if arrays is not None else not edm_layout
+    try:
+        _write_qm9(qm9, out_dir, edm_layout, write_arrays, splits or qm9.SPLITS, no_smiles, force)
+    except (StomaxError, OSError) as exc:  # read-only or full --out, qm9pack missing: one line
+        raise click.ClickException(error_line(exc)) from exc
+
+
+def _write_qm9(qm9, out_dir, edm_layout, write_arrays, splits, no_smiles, force):
     t0 = time.time()
-    res = qm9.write_arrays(out_dir, splits, force=force) if (arrays if arrays is not None else not edm_layout) else {}
+    res = qm9.write_arrays(out_dir, splits, force=force) if write_arrays else {}
     if edm_layout:
         res.update({f"edm:{k}": v for k, v in
                     qm9.write_edm_layout(out_dir, splits, smiles=not no_smiles, force=force).items()})
-    total = {"written": 0, "kept": 0}
+    total = {"written": 0, "kept": 0, "repaired": 0}
     for key, (path, what) in res.items():
         size = os.path.getsize(path)
         total[what] = total.get(what, 0) + size
         note = "  (EDM's novelty reference: the SMILES of the train split)" if key == "edm:smiles" else ""
+        if what == "repaired":
+            note += "  (its content no longer matched what was written: damaged or edited; written again)"
         click.echo(f"{what:8s} {size / 1e6:7.1f} MB  {path}{note}")
     if edm_layout:
         click.echo("EDM / UniGEM read qm9/temp/qm9/*.npz and qm9/temp/qm9_smiles.pickle relative to the "
                    "directory their scripts run in: use --out CHECKOUT/qm9/temp, or a qm9/temp in the "
                    f"directory you run them from.  GeoBFN: set dataset.datadir to {out_dir}/qm9.")
-    click.echo(f"done in {time.time() - t0:.1f} s: {total['written'] / 1e6:.1f} MB written, "
+    click.echo(f"done in {time.time() - t0:.1f} s: {(total['written'] + total['repaired']) / 1e6:.1f} MB written, "
                f"{total['kept'] / 1e6:.1f} MB already up to date, in {os.path.abspath(out_dir)}")
 
 
