@@ -144,7 +144,7 @@ def test_qm9_cache_temporaries_of_dead_processes_are_removed(tmp_path, monkeypat
 @pytest.fixture(scope="module")
 def qm9_out(tmp_path_factory):
     out = tmp_path_factory.mktemp("qm9")
-    assert_ok(run("data", "qm9", "--out", out, "--split", "valid", "--edm-layout", "--no-smiles"))
+    assert_ok(run("data", "qm9", "--out", out, "--split", "valid", "--edm-layout", "--arrays", "--no-smiles"))
     return out
 
 
@@ -159,7 +159,8 @@ def test_data_qm9_rewrites_a_damaged_output_whose_stamp_is_intact(qm9_out, name,
         b = bytearray(good)
         b[len(b) // 2] ^= 1
         f.write_bytes(bytes(b))
-    res = assert_ok(run("data", "qm9", "--out", qm9_out, "--split", "valid", "--edm-layout", "--no-smiles"))
+    res = assert_ok(run("data", "qm9", "--out", qm9_out, "--split", "valid", "--edm-layout", "--arrays",
+                        "--no-smiles"))
     line = next(ln for ln in res.output.splitlines() if ln.endswith("written again)") and name.split("/")[-1] in ln)
     assert line.startswith("repaired")
     assert f.read_bytes() == good
@@ -167,6 +168,8 @@ def test_data_qm9_rewrites_a_damaged_output_whose_stamp_is_intact(qm9_out, name,
 
 def test_data_qm9_keeps_intact_outputs(qm9_out):
     before = {p: p.stat().st_mtime_ns for p in qm9_out.rglob("*.npz")}
-    res = assert_ok(run("data", "qm9", "--out", qm9_out, "--split", "valid", "--edm-layout", "--no-smiles"))
-    assert res.output.count("kept") == 2 and "written" not in res.output.replace("written again", "")
+    res = assert_ok(run("data", "qm9", "--out", qm9_out, "--split", "valid", "--edm-layout", "--arrays",
+                        "--no-smiles"))
+    files = [ln for ln in res.output.splitlines() if ln.split(" ", 1)[0] in ("kept", "written", "repaired")]
+    assert [ln.split(" ", 1)[0] for ln in files] == ["kept", "kept"] and " 0.0 MB written," in res.output
     assert {p: p.stat().st_mtime_ns for p in qm9_out.rglob("*.npz")} == before
