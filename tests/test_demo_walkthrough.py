@@ -128,5 +128,5 @@ def test_geobfn_demo_model_loads_and_samples_through_the_adapter(tmp_path):
     model = ADAPTER.load_model(res["out"], src)
     import stomax
 
-    mols = ADAPTER.sample_molecules(model, 4, stomax.sampler("stomax", rng="per_molecule", seed=0), n_steps=10)
+    mols = ADAPTER.sample_molecules(model, 4, stomax.sampler("stomax"), n_steps=10, seed=0)
     assert mols["positions"].shape[0] == 4 and torch.isfinite(torch.as_tensor(mols["positions"])).all()
