@@ -13,6 +13,7 @@ from typing import Sequence
 import numpy as np
 
 from .grid import config_hash
+from ..evaluate.io import concat_arrays as merge_arrays  # noqa: F401 - the bench's name for it
 from .store import BenchStoreError, ShardRef, Store, damaged_message, sha256_file, write_json_atomic
 
 METRIC_KEYS = ("atom_stability", "mol_stability", "validity", "uniqueness", "valid_and_unique",
@@ -20,34 +21,31 @@ METRIC_KEYS = ("atom_stability", "mol_stability", "validity", "uniqueness", "val
 RATE_KEYS = ("atom_stability", "mol_stability", "validity", "uniqueness", "valid_and_unique", "novelty")
 
 
-def merge_arrays(parts: Sequence[dict]) -> dict:
-    """Concatenate molecule arrays of different padded widths N (pads with masked zeros)."""
-    if not parts:
-        return {"positions": np.zeros((0, 1, 3), np.float32), "atom_types": np.zeros((0, 1), np.int64),
-                "node_mask": np.zeros((0, 1), bool)}
-    N = max(p["positions"].shape[1] for p in parts)
-    out = {}
-    for key, fill in (("positions", 0.0), ("atom_types", 0), ("node_mask", False), ("charges", 0)):
-        if key == "charges" and not all("charges" in p for p in parts):
-            continue
-        arrs = []
-        for p in parts:
-            a = np.asarray(p[key])
-            pad = [(0, 0), (0, N - a.shape[1])] + [(0, 0)] * (a.ndim - 2)
-            arrs.append(np.pad(a, pad, constant_values=fill) if N != a.shape[1] else a)
-        out[key] = np.concatenate(arrs, axis=0)
-    return out
-
-
-def score(arrays: dict, *, dataset: str, protocol: str, reference_smiles=None) -> dict:
+def score(arrays: dict, *, dataset: str, protocol: str, reference_smiles=None, molecules=None) -> dict:
+    """Metrics of the merged ``arrays``; ``molecules=(sdf, png, n)`` also writes them out."""
     try:
         from ..evaluate import evaluate
     except ImportError as exc:  # pragma: no cover - the evaluator ships with stomax
         raise BenchStoreError(f"the shared evaluator stomax.evaluate cannot be imported: {exc}") from exc
     rep = evaluate(arrays["positions"], arrays["atom_types"], arrays["node_mask"], dataset=dataset,
                    protocol=protocol, reference_smiles=reference_smiles)
+    if molecules is not None:
+        write_molecules(rep, arrays, *molecules)
     m = dict(rep.metrics)
     return {k: m.get(k) for k in METRIC_KEYS}
+
+
+def write_molecules(rep, arrays: dict, sdf, png, n_png: int) -> None:
+    """The row's molecules as an SDF (evaluator's bonds and verdicts) and a PNG grid."""
+    from ..evaluate.export import write_png, write_sdf
+
+    args = (rep, arrays["positions"], arrays["atom_types"], arrays["node_mask"])
+    try:
+        write_sdf(sdf, *args)
+        if n_png:
+            write_png(png, *args, n=n_png)
+    except OSError as exc:
+        raise BenchStoreError(f"cannot write the molecules of a row to {sdf.parent}: {exc}") from exc
 
 
 def _std(values) -> float | None:
@@ -59,9 +57,12 @@ def _std(values) -> float | None:
 
 def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, protocol: str,
                   reference_smiles=None, reference_id: str | None = None,
-                  allow_partial: bool = True, run_hash: str | None = None) -> dict:
+                  allow_partial: bool = True, run_hash: str | None = None,
+                  molecules: tuple | None = None) -> dict:
     """Score the finished shards among ``refs`` (one cell).  Returns ``{"metrics", "per_seed",
-    "std", "n", "n_expected", "complete", "sampling_seconds", "env", "model_info"}``."""
+    "std", "n", "n_expected", "complete", "sampling_seconds", "env", "model_info"}``.
+    ``molecules=(sdf path, png path, n drawn)`` also writes the cell's molecules (rewritten
+    whenever the scores are, and when a file is missing)."""
     done = [r for r in refs if store.is_done(r, run_hash)]  # shards of another run never count
     complete = len(done) == len(refs)
     n_expected = sum(r.count for r in refs)
@@ -78,7 +79,8 @@ def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, proto
                              "version": _version()})
     cache = store.shard_dir(refs[0].row_key) / "metrics.json"
     cached = _cached(cache, cache_key, "result")
-    if cached is not None:
+    if cached is not None and (molecules is None or (molecules[0].exists()
+                                                     and (not molecules[2] or molecules[1].exists()))):
         return cached
     by_seed: dict[int, list[dict]] = {}
     for r in done:
@@ -94,7 +96,7 @@ def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, proto
             per_seed[str(s)] = score(merge_arrays(parts), dataset=dataset, protocol=protocol,
                                      reference_smiles=reference_smiles)
     metrics = score(merge_arrays(merged_parts), dataset=dataset, protocol=protocol,
-                    reference_smiles=reference_smiles)
+                    reference_smiles=reference_smiles, molecules=molecules)
     std = {k: _std([per_seed[s].get(k) for s in per_seed]) for k in RATE_KEYS} if per_seed else {}
     result = {"metrics": metrics, "per_seed": per_seed, "std": std,
               "n": sum(r.count for r in done), "n_expected": n_expected, "complete": complete,

@@ -2,9 +2,12 @@
 tables and figure), used by the command line and callable from Python."""
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 from typing import Callable, Sequence
 
+from .._log import upstream_output
 from ..errors import StomaxError
 from .evaluation import training_sample_row
 from .evaluation import evaluate_cell
@@ -24,6 +27,11 @@ DEFAULT_BATCH_SIZE = 100
 #: the Data row scores at least this many training molecules (about a second): its sampling
 #: noise stays well below the rows' (the paper's Data row is the whole set)
 DATA_ROW_MOLECULES = 5000
+#: each row's molecules go to OUT/molecules/<row name>.sdf, the first MOLECULES_DRAWN to a PNG
+MOLECULES_DIR = "molecules"
+#: what upstream code printed while the models were loaded
+UPSTREAM_LOG = "bench.log"
+MOLECULES_DRAWN = 24
 
 
 def _reference(novelty: bool, dataset: str):
@@ -59,16 +67,15 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
               dataset: str | None = None, protocol: str = "edm", executor: str = "local",
               device: str = "cpu", plugins: Sequence[str] = (), ray_address: str | None = None,
               ray_num_cpus: int | None = None, threads: int | None = 1,
-              novelty: bool = False, data_row: bool = True,
+              novelty: bool = False, data_row: bool = True, molecules: int = MOLECULES_DRAWN,
               progress: bool = True, echo: Callable[[str], None] = print) -> dict:
     """Run (or resume) a bench and write its reports.  Returns ``{"out", "rows", "markdown",
-    "figures", "sampled", "reused"}``."""
+    "figures", "sampled", "reused"}``.  ``molecules``: write ``OUT/molecules/<row>.sdf`` and a
+    PNG of the first ``molecules`` molecules per row (0: the SDF only, None: neither)."""
     if executor not in EXECUTORS:
         raise BenchConfigError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     if executor == "ray":
         import_ray()  # fail early, with the install hint
-        import os
-
         if ray_address or os.environ.get("RAY_ADDRESS"):
             check_ray_address(ray_address or os.environ["RAY_ADDRESS"])  # before any model loads
     if batch_size < 1:
@@ -88,15 +95,22 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
     # with the local executor, to sample
     adapters, loaded, infos = [], [], {}
     labels = unique_labels(specs)
+    # what upstream code prints while it is imported and built (EDM: its noise schedule, old
+    # SyntaxWarnings) goes to a log, moved to OUT/bench.log once OUT is known
+    fd, upstream_log = tempfile.mkstemp(prefix="stomax-bench-", suffix=".log")
+    os.close(fd)
     for spec, lab in zip(specs, labels):
         adapter = get_adapter(spec.adapter)
         try:
-            obj = adapter.load_model(spec.path, spec.checkout, "cpu" if executor == "ray" else device)
-        except StomaxError:
+            with upstream_output(upstream_log, f"loading --model {lab}"):
+                obj = adapter.load_model(spec.path, spec.checkout, "cpu" if executor == "ray" else device)
+        except StomaxError as exc:
+            exc.args = (f"{exc.args[0] if exc.args else exc} (upstream output: {upstream_log})", *exc.args[1:])
             raise
         except Exception as exc:  # noqa: BLE001 - a missing file, a bad checkout: say which model
             raise BenchConfigError(f"--model {lab}: adapter {spec.adapter!r} could not load the model "
-                                   f"({spec.path or 'packaged weights'}): {type(exc).__name__}: {exc}") from exc
+                                   f"({spec.path or 'packaged weights'}): {type(exc).__name__}: {exc} "
+                                   f"(upstream output: {upstream_log})") from exc
         adapters.append(adapter)
         loaded.append(obj)
         infos[lab] = canonical(adapter.describe_model(obj) or {})
@@ -122,6 +136,7 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
         n_tmp = store.clean_temporaries()
         if n_tmp:
             echo(f"removed {n_tmp} temporary file(s) an interrupted run left in {store.root}")
+        _keep_upstream_log(upstream_log, store.root / UPSTREAM_LOG, echo)
 
         row_labels, todo, reused = {}, [[] for _ in specs], 0
         for i, c, key in plan.rows():
@@ -153,14 +168,26 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
                 run_ray([t for tasks in todo for t in tasks], plugins=list(plugins), address=ray_address,
                         num_cpus=ray_num_cpus, progress=progress)
     result = render_report(store.root, protocol=protocol, novelty=novelty, data_row=data_row,
-                           progress=progress, echo=echo)
+                           molecules=molecules, progress=progress, echo=echo)
     result.update(sampled=n_todo, reused=reused)
     return result
 
 
+def _keep_upstream_log(tmp: str, dest: Path, echo) -> None:
+    """Append the temporary upstream log to ``OUT/bench.log``; say so when upstream printed."""
+    text = Path(tmp).read_text(errors="replace")
+    os.unlink(tmp)
+    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.startswith("--- ")]
+    if not lines:
+        return
+    with open(dest, "a", encoding="utf-8") as fh:
+        fh.write(text)
+    echo(f"upstream output while loading the model ({len(lines)} lines): {dest}")
+
+
 def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = False,
-                  data_row: bool = True, plugins: Sequence[str] = (), progress: bool = True,
-                  echo: Callable[[str], None] = print) -> dict:
+                  data_row: bool = True, plugins: Sequence[str] = (), molecules: int | None = MOLECULES_DRAWN,
+                  progress: bool = True, echo: Callable[[str], None] = print) -> dict:
     """Score the shards in ``out`` (merged per cell) and (re)write results.{json,md,csv} and the
     interpolation figure.  Needs no model: only ``bench.json`` and the shards."""
     load_plugins(plugins)
@@ -177,9 +204,13 @@ def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = Fal
 
     evaluated = {}
     for _, _, key in tqdm(plan.rows(), desc="scoring", unit="row", disable=not progress, dynamic_ncols=True):
+        mols = None
+        if molecules is not None:
+            folder, name = store.root / MOLECULES_DIR, store.row_name(key) or key
+            mols = (folder / f"{name}.sdf", folder / f"{name}.png", int(molecules))
         evaluated[key] = evaluate_cell(store, plan.shards_of_key(key), dataset=plan.dataset,
                                        protocol=protocol, reference_smiles=reference, reference_id=ref_id,
-                                       run_hash=run_hash)
+                                       run_hash=run_hash, molecules=mols)
     rows = build_rows(plan, evaluated, labels, run_hash)
     title = header(plan, rows, protocol)
     figures = draw_interpolation(rows, store.root, title=plan.dataset.upper())
@@ -190,6 +221,8 @@ def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = Fal
     echo(rep["markdown"])
     for f in figures:
         echo(f"figure: {store.root / f}")
+    if molecules is not None:
+        echo(f"molecules: {store.root / MOLECULES_DIR}/<row>.sdf" + (" and .png" if molecules else ""))
     echo(f"results: {store.root / 'results.md'}, results.csv, results.json")
     return {"out": store.root, "rows": rows, "markdown": rep["markdown"], "figures": figures,
             "json": rep["json"]}

@@ -35,48 +35,23 @@ def _sanitize_smiles(mol):
     return Chem.MolToSmiles(mol), None
 
 
-def _revisited_stable_atoms(mol, symbols, bonds, formal_charges):
-    """Charge- and aromatic-aware atom stability (opt-in "revisited" protocol).
-
-    Bond orders are the EDM ones; a ring bond whose length lies in the
-    aromatic band counts 1 and the atom may receive at most one extra pi bond
-    from its aromatic bonds (a Kekule structure), i.e. valence in
-    {v + a, v + a + 1} where v sums the other bonds and a counts aromatic ones.
-    Allowed valences depend on the formal charge.
+def _revisited_graph(mol, symbols, bonds, formal_charges):
+    """The opt-in "revisited" protocol (:mod:`.revisited`): a ring bond whose length lies in the
+    aromatic band becomes an aromatic bond of ``mol`` (in place, so RDKit sanitises that graph,
+    as the reference does) and each atom's (aromatic bonds, other valence) must be in the
+    revisited table for its element and formal charge.  -> per-atom stability (list of bool).
     """
-    from rdkit import Chem
-    from .tables import ALLOWED_VALENCE_CHARGED
+    from .revisited import mark_aromatic, ring_aromatic, stable_atoms
 
-    n = len(symbols)
-    try:
-        m2 = Chem.Mol(mol)
-        m2.UpdatePropertyCache(strict=False)
-        Chem.FastFindRings(m2)
-        ri = m2.GetRingInfo()
-        in_ring = [ri.NumBondRings(k) > 0 for k in range(len(bonds))]
-    except Exception:
-        in_ring = [False] * len(bonds)
-    v = [0] * n
-    a = [0] * n
-    for k, (i, j, o, ar) in enumerate(bonds.tolist() if hasattr(bonds, "tolist") else bonds):
-        i, j = int(i), int(j)
-        if ar and in_ring[k]:
-            a[i] += 1
-            a[j] += 1
-        else:
-            v[i] += int(o)
-            v[j] += int(o)
-    count = 0
-    for k in range(n):
-        q = 0 if formal_charges is None else int(formal_charges[k])
-        allowed = ALLOWED_VALENCE_CHARGED.get((symbols[k], q), ())
-        opts = (v[k] + a[k], v[k] + a[k] + 1) if a[k] else (v[k],)
-        count += any(x in allowed for x in opts)
-    return count
+    rows = bonds.tolist() if hasattr(bonds, "tolist") else list(bonds)
+    arom = ring_aromatic(mol, [r[3] for r in rows])
+    mark_aromatic(mol, arom)
+    rows = [(int(i), int(j), int(o), ar) for (i, j, o, _), ar in zip(rows, arom)]
+    return stable_atoms(symbols, formal_charges, rows)
 
 
 def score_one(symbols, bonds, protocol="edm", formal_charges=None):
-    """-> (valid, smiles, full_smiles, n_fragments, reason, revisited_n_stable|None)."""
+    """-> (valid, smiles, full_smiles, n_fragments, reason, revisited per-atom stability|None)."""
     from rdkit import Chem
 
     bt = _init()
@@ -97,7 +72,7 @@ def score_one(symbols, bonds, protocol="edm", formal_charges=None):
         for b in blist:
             add(b[0], b[1], bt[b[2]])
         if protocol == "revisited":
-            rev = _revisited_stable_atoms(mol, symbols, bonds, formal_charges)
+            rev = _revisited_graph(mol, symbols, bonds, formal_charges)
         full, err = _sanitize_smiles(mol)
         if full is None:
             return False, None, None, 0, f"RDKit sanitization failed: {err}", rev

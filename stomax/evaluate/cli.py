@@ -21,8 +21,17 @@ import click
 @click.option("--json", "as_json", is_flag=True, help="Print the metrics as JSON.")
 @click.option("--molecules", "per_molecule", type=click.Path(dir_okay=False), default=None,
               help="Also write per-molecule records (JSON lines) to this file.")
+@click.option("--sdf", "sdf_out", type=click.Path(dir_okay=False), default=None,
+              help="Write the molecules to this SDF with the evaluator's bonds and per-molecule "
+                   "stomax_stable / stomax_valid / stomax_reason / stomax_unstable_atoms properties.")
+@click.option("--png", "png_out", type=click.Path(dir_okay=False), default=None,
+              help="Draw the first --png-molecules molecules as a grid of 2D depictions (legends "
+                   "stable/unstable, valid/invalid; unstable atoms highlighted) to this PNG.")
+@click.option("--png-molecules", type=click.IntRange(min=1), default=24, show_default=True,
+              help="How many molecules the PNG shows.")
 @click.option("--n-jobs", type=int, default=None, help="RDKit worker processes (default: CPUs available).")
-def eval_command(files, dataset, protocol, reference, as_json, per_molecule, n_jobs):
+def eval_command(files, dataset, protocol, reference, as_json, per_molecule, sdf_out, png_out, png_molecules,
+                 n_jobs):
     """Score molecule files (.npz molecule arrays, .xyz, .sdf).  Several files
     (e.g. shards) are merged first, so uniqueness is over the merged set.
 
@@ -37,8 +46,9 @@ def eval_command(files, dataset, protocol, reference, as_json, per_molecule, n_j
 
     try:
         _refuse_duplicates(files)
-        if per_molecule:
-            require_writable_folder(per_molecule, "--molecules")
+        for path, opt in ((per_molecule, "--molecules"), (sdf_out, "--sdf"), (png_out, "--png")):
+            if path:
+                require_writable_folder(path, opt)
         ref = load_reference(reference) if reference else None
         parsed = [(f, read_molecules(f, dataset=dataset)) for f in files]
         for w in _same_content_warnings(files):
@@ -55,6 +65,8 @@ def eval_command(files, dataset, protocol, reference, as_json, per_molecule, n_j
             with atomic_path(per_molecule) as tmp, open(tmp, "w") as fh:
                 for r in rep.molecules:
                     fh.write(json.dumps(r.to_dict()) + "\n")
+        if sdf_out or png_out:
+            _export(rep, [_normalised(d, dataset, protocol) for _, d in parsed], sdf_out, png_out, png_molecules)
     except (StomaxError, FileNotFoundError, ValueError) as e:
         raise click.ClickException(str(e)) from None
     for w in rep.warnings:
@@ -65,6 +77,37 @@ def eval_command(files, dataset, protocol, reference, as_json, per_molecule, n_j
         if len(files) > 1:
             click.echo(f"merged {len(files)} files")
         click.echo(rep.table())
+
+
+def _normalised(d: dict, dataset: str, protocol: str) -> dict:
+    """A file's arrays as (positions, type indices, mask[, formal charges]) for concatenation."""
+    from stomax.evaluate import tables
+    from stomax.evaluate.core import _norm_dataset, coerce_inputs
+
+    P, T, mask = coerce_inputs(d["positions"], d["atom_types"], d.get("node_mask"),
+                               tables.DECODERS[_norm_dataset(dataset)])
+    out = {"positions": P, "atom_types": T, "node_mask": mask}
+    if protocol == "revisited" and d.get("formal_charges") is not None:
+        out["formal_charges"] = d["formal_charges"]
+    return out
+
+
+def _export(rep, arrays, sdf_out, png_out, png_molecules) -> None:
+    """``--sdf`` / ``--png``: the merged molecules with the evaluator's bonds and verdicts."""
+    from stomax.evaluate.export import write_png, write_sdf
+    from stomax.evaluate.io import concat_arrays
+
+    a = concat_arrays(arrays)
+    args = (rep, a["positions"], a["atom_types"], a["node_mask"], a.get("formal_charges"))
+    try:
+        if sdf_out:
+            n = write_sdf(sdf_out, *args)
+            click.echo(f"wrote {n} molecules with the evaluator's bonds to {sdf_out}", err=True)
+        if png_out:
+            n = write_png(png_out, *args, n=png_molecules)
+            click.echo(f"drew the first {n} molecules to {png_out}", err=True)
+    except OSError as e:
+        raise click.ClickException(f"cannot write the molecules: {e}") from None
 
 
 def _refuse_duplicates(files) -> None:
