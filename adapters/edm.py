@@ -170,22 +170,6 @@ class EDMAdapter(Adapter):
             return None
         return s, torch.full_like(t, list(grid)[k - 1]) / T
 
-    def step(self, model, active, s, t, zt, node_mask, edge_mask, context, fix_noise=False):
-        """One reverse step ``zt -> zs`` of the patched ``sample_p_zs_given_zt``."""
-        times = self._grid_step(model, active, s, t)
-        if times is None:
-            return zt
-        s, t = times
-        x, extra = self.diffused(model, zt)
-        chain = loop.Chain(
-            model, active.sampler,
-            noise=lambda like: model.sample_combined_position_feature_noise(
-                1 if fix_noise else zt.size(0), zt.size(1), node_mask),
-            context={"node_mask": node_mask, "edge_mask": edge_mask, "context": context, **extra},
-            project=loop.masked_projection(node_mask, N_DIMS))
-        x_s, pred, _ = loop.step(chain, x, model.inflate_batch_array(t, zt), model.inflate_batch_array(s, zt))
-        return self.joined(model, x_s, pred)
-
     def check_step_arguments(self, model, kwargs) -> None:
         if kwargs:
             raise PatchError(f"stomax {self.name}: unexpected arguments to sample_p_zs_given_zt: "
@@ -195,8 +179,22 @@ class EDMAdapter(Adapter):
         adapter = self
 
         def sample_p_zs_given_zt(self, s, t, zt, node_mask, edge_mask, context, fix_noise=False, **kwargs):
+            """One reverse step ``zt -> zs``: :func:`stomax.loop.step` with upstream's noise function."""
             adapter.check_step_arguments(self, kwargs)
-            return adapter.step(self, active(), s, t, zt, node_mask, edge_mask, context, fix_noise)
+            ap = active()
+            times = adapter._grid_step(self, ap, s, t)
+            if times is None:
+                return zt
+            s, t = times
+            x, extra = adapter.diffused(self, zt)
+            chain = loop.Chain(
+                self, ap.sampler,
+                noise=lambda like: self.sample_combined_position_feature_noise(
+                    1 if fix_noise else zt.size(0), zt.size(1), node_mask),
+                context={"node_mask": node_mask, "edge_mask": edge_mask, "context": context, **extra},
+                project=loop.masked_projection(node_mask, N_DIMS))
+            x_s, pred, _ = loop.step(chain, x, self.inflate_batch_array(t, zt), self.inflate_batch_array(s, zt))
+            return adapter.joined(self, x_s, pred)
 
         return sample_p_zs_given_zt
 

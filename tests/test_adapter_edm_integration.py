@@ -265,3 +265,36 @@ def test_hooks_drive_the_generic_loop(edm):
     assert x.shape == x_T.shape and torch.isfinite(x).all()
     mu, sigma = stomax.plugins.get_plugin_manager().hook.schedule(model=model, t=0.5)
     assert abs(mu.item() ** 2 + sigma.item() ** 2 - 1) < 1e-5
+
+
+def test_frames_from_the_patched_step_to_the_update_formula(edm):
+    """The call chain from EDM's patched ``sample_p_zs_given_zt`` to the family formula: the
+    adapter's step, the loop's step, the step hook (pluggy's dispatch), the sampler, the formula."""
+    import inspect
+
+    from stomax import family
+
+    _, model, _, _ = edm
+    nm, em = batch()
+    zt = random_zt(nm, 3 + model.in_node_nf)
+    seen = []
+    real = family.family_step
+
+    def spy(*a, **k):
+        names = [(f.function, f.filename) for f in inspect.stack()[1:]]
+        top = next(i for i, (fn, _) in enumerate(names) if fn == "sample_p_zs_given_zt")
+        seen.append(names[:top + 1])
+        return real(*a, **k)
+
+    s, t = torch.full((3, 1), 499) / 1000, torch.full((3, 1), 500) / 1000
+    try:
+        family.family_step = spy
+        with stomax.use(model, "stomax"):
+            model.sample_p_zs_given_zt(s, t, zt, nm, em, None)
+    finally:
+        family.family_step = real
+    chain = seen[0]
+    ours = [fn for fn, f in chain if "pluggy" not in f]
+    print("\npatched step -> formula:", " <- ".join(fn for fn, _ in chain))
+    assert ours == ["step_output", "step", "step", "sample_p_zs_given_zt"]  # Sampler, hook, loop, adapter
+    assert len(chain) - len(ours) <= 3  # pluggy's dispatch frames
