@@ -82,6 +82,9 @@ class EDMAdapter(Adapter):
     )
     checkout_markers = ("equivariant_diffusion/en_diffusion.py", "egnn/models.py", "qm9/models.py",
                         "qm9/sampling.py", "configs/datasets_config.py", "eval_analyze.py")
+    #: where the upstream's own evaluation writes its log: (command-line option, file name);
+    #: a patched run appends which sampler produced it (``stomax.autopatch``)
+    run_logs = (("--model_path", "eval_log.txt"),)
     options = {
         "n_steps": "number of reverse steps K on the model's 1/T lattice (default T; K dividing T "
                    "gives the exact strided grid)",
@@ -92,6 +95,8 @@ class EDMAdapter(Adapter):
     #: a method only the UniGEM fork has (same module and class name as EDM); False: not the fork
     fork_marker = "sample_bfn"
     is_fork = False
+    #: options only UniGEM's main_qm9.py writes into args.pickle (tells its models from EDM's)
+    fork_args = ("property_pred", "atom_type_pred", "sep_noisy_node", "branch_layers_num", "prediction_threshold_t")
 
     def check_options(self, options: dict) -> dict:
         options = super().check_options(options)
@@ -301,6 +306,11 @@ class EDMAdapter(Adapter):
             raise AdapterError(f"{model_path} is not an {self.name} model directory (no args.pickle)")
         with open(model_path / "args.pickle", "rb") as fh:
             args = pickle.load(fh)
+        if any(hasattr(args, k) for k in self.fork_args) != self.is_fork:
+            other, what = ("unigem", "a UniGEM") if not self.is_fork else ("edm", "an EDM")
+            raise AdapterError(f"{model_path} holds {what} model (its args.pickle "
+                               f"{'has' if not self.is_fork else 'lacks'} UniGEM's options such as "
+                               f"atom_type_pred): use --model {other}:{model_path} with a {other} checkout")
         self.fix_args(args)
         args.cuda = str(device).startswith("cuda")
         args.device = torch.device(device)

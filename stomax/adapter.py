@@ -73,6 +73,9 @@ class Adapter:
     checkout_markers: tuple[str, ...] = ()
     #: adapter options accepted in ``use(..., options={...})`` and ``--param``: name -> description
     options: dict = {}
+    #: ``(option, file)`` pairs: a patched upstream run given ``option DIR`` writes its log to
+    #: ``DIR/file``; stomax appends to it which sampler produced the run
+    run_logs: tuple = ()
 
     # ---------------------------------------------------------------- the model hooks
     def predict_eps(self, model, x_t, t, context):

@@ -71,9 +71,36 @@ def activate(module_globals: dict) -> None:
         raise RuntimeError(f"stomax: {module_globals.get('__name__')} defines no {adapter.patch_class}")
     _PROCESS.enter_context(stomax.use(cls, config["sampler"], **config.get("params", {}),
                                       options=config.get("options", {})))
+    banner = (f"stomax: {adapter.name} {adapter.patch_class} samples with {config['label']}"
+              + (f" options={config['options']}" if config.get("options") else ""))
     if not os.environ.get("STOMAX_QUIET"):
-        print(f"stomax: {adapter.name} {adapter.patch_class} samples with {config['label']}"
-              + (f" options={config['options']}" if config.get("options") else ""), file=sys.stderr)
+        print(banner, file=sys.stderr)
+    _record_in_run_logs(adapter, banner, config)
+
+
+def _record_in_run_logs(adapter, banner: str, config: dict) -> None:
+    """At exit, append the banner to the upstream's own run log (e.g. EDM's
+    ``MODEL_PATH/eval_log.txt``) when this process wrote it, so the log says which sampler
+    produced its numbers."""
+    import time
+
+    started = time.time()
+    argv = list(sys.argv)
+
+    def append():
+        for option, name in adapter.run_logs:
+            if option not in argv[:-1]:
+                continue
+            log = Path(argv[argv.index(option) + 1]) / name
+            try:
+                if log.is_file() and log.stat().st_mtime >= started - 1:
+                    with open(log, "a", encoding="utf-8") as fh:
+                        fh.write(f"{banner} (stomax {config.get('stomax_version')}, "
+                                 f"sampler config {json.dumps(config.get('params', {}))})\n")
+            except OSError:
+                pass  # a record is a courtesy: never fail the user's run over it
+
+    atexit.register(append)
 
 
 class _PatchOnImport(importlib.abc.MetaPathFinder):

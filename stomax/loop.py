@@ -144,14 +144,29 @@ def step(chain: Chain, x_t: torch.Tensor, t, s, *, at_t: tuple | None = None, at
     z = chain.noise(x_t)
     if chain.shape_noise is not None:
         z = chain.shape_noise(z, pred.x0, coeffs, sampler)
-    out = hooks().step(state=StepState(x_t, pred.x0, t, s), eps_hat=eps, coeffs=coeffs, noise=z,
-                       sampler=sampler)
+    try:
+        out = hooks().step(state=StepState(x_t, pred.x0, t, s), eps_hat=eps, coeffs=coeffs, noise=z,
+                           sampler=sampler)
+    except NonFiniteError as exc:
+        raise NonFiniteError(_diverged(str(exc), t, eps if not all_finite(eps) else x_t)) from None
     if out is None:
         raise NonFiniteError(f"no sampler plugin implements a step for {sampler!r}")
     x_s = chain.project(out.x_s) if chain.project is not None else out.x_s
     if not all_finite(x_s):
-        raise NonFiniteError(f"sampler {sampler.label()} produced a non-finite x_s at t={t!r}")
+        raise NonFiniteError(_diverged(f"sampler {sampler.label()} produced a non-finite x_s", t, x_s))
     return x_s, pred, out
+
+
+def _diverged(what: str, t, x: torch.Tensor) -> str:
+    """One message for a chain that went non-finite: where (model time), which molecules (rows
+    of the batch), and how to tell a broken model from a sampler problem."""
+    tt = float(t.reshape(-1)[0]) if isinstance(t, torch.Tensor) else float(t)
+    rows = ""
+    if x.dim() >= 3:
+        bad = torch.nonzero((~torch.isfinite(x)).flatten(1).any(1)).flatten().tolist()
+        rows = f"; molecules {bad[:10]}{' ...' if len(bad) > 10 else ''} of this batch of {x.shape[0]}"
+    return (f"{what} at model time t={tt:.4g}{rows}. If sampler 'default' (the native rule) diverges "
+            "too, the model itself does: untrained or broken weights (a random network does this)")
 
 
 def sample(chain: Chain, x: torch.Tensor, grid: Sequence, *,

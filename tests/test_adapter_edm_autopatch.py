@@ -132,6 +132,8 @@ def test_patch_eval_analyze_unpatch(checkout):
     assert res.returncode == 0, log[-3000:]
     assert "stomax: edm EnVariationalDiffusion samples with stomax" in res.stderr
     assert "stomax: edm sampled 4 molecules, 10 steps with stomax on a 10-step lattice grid" in res.stderr
+    # EDM's own log says which sampler produced its numbers
+    assert "stomax: edm EnVariationalDiffusion samples with stomax" in (model_dir / "eval_log.txt").read_text()
 
     _cli("unpatch", "--path", str(root))
     assert hashlib.sha256(target.read_bytes()).hexdigest() == before
