@@ -7,8 +7,9 @@ uses (``Adapter.sample_molecules`` -> the checkout's ``qm9.sampling.sample`` -> 
 
 For each dataset (QM9: molecules padded to 29 atoms; GEOM-Drugs: 181) it prints the time per
 reverse step (the difference between a 1-step and a 2-step run, so loading, masks and the t = 0
-decode cancel) and the peak resident memory of the process, padded and bucketed, and their
-ratios.  Every configuration runs in a fresh subprocess (peak RSS is per process); atom counts
+decode cancel) as process CPU time -- robust on a shared machine with one torch thread -- and
+wall time, and the peak memory of the process (RSS; allocated GPU memory with --device cuda),
+padded and bucketed, and their ratios.  Every configuration runs in a fresh subprocess (peak RSS is per process); atom counts
 are drawn per molecule from the dataset's histogram (EDM's config), the same in both runs.
 """
 from __future__ import annotations
@@ -38,19 +39,19 @@ def worker(a) -> dict:
         save_model_dir(model, args, Path(tmp) / "m")
         loaded = adapter.load_model(Path(tmp) / "m", checkout=a.checkout, device=a.device)
     sampler = stomax.sampler("default")
-    times = {}
+    wall, cpu = {}, {}
     with torch.no_grad():
         for k in (1, 2):
             if a.device == "cuda":
                 torch.cuda.synchronize()
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             out = adapter.sample_molecules(loaded, a.molecules, sampler, n_steps=k, seed=0, batch_size=a.molecules,
                                            bucket=a.mode == "bucketed")
             if a.device == "cuda":
                 torch.cuda.synchronize()
-            times[k] = time.perf_counter() - t0
+            wall[k], cpu[k] = time.perf_counter() - t0, time.process_time() - c0
     counts = out["node_mask"].sum(1)
-    return {"per_step_s": times[2] - times[1], "one_step_run_s": times[1],
+    return {"per_step_s": wall[2] - wall[1], "per_step_cpu_s": cpu[2] - cpu[1], "one_step_run_s": wall[1],
             "peak_rss_mb": (torch.cuda.max_memory_allocated() / 2**20 if a.device == "cuda"
                             else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
             "padded_to": int(out["node_mask"].shape[1]), "mean_atoms": float(counts.mean()),
@@ -93,9 +94,11 @@ def main():
         n = a.molecules if dataset == "qm9" else a.geom_molecules
         print(f"\n{dataset}: {n} molecules, padded to {pd['padded_to']} atoms, mean {pd['mean_atoms']:.1f}, "
               f"{pd['distinct_sizes']} distinct sizes")
-        print(f"  padded    {pd['per_step_s']:8.2f} s/step   peak RSS {pd['peak_rss_mb']:8.0f} MB")
-        print(f"  bucketed  {bk['per_step_s']:8.2f} s/step   peak RSS {bk['peak_rss_mb']:8.0f} MB")
-        print(f"  speed-up  {pd['per_step_s'] / bk['per_step_s']:8.2f}x          peak memory "
+        for name, r in (("padded", pd), ("bucketed", bk)):
+            print(f"  {name:9s} {r['per_step_cpu_s']:8.2f} CPU-s/step ({r['per_step_s']:.2f} s wall)   "
+                  f"peak memory {r['peak_rss_mb']:8.0f} MB")
+        print(f"  speed-up  {pd['per_step_cpu_s'] / bk['per_step_cpu_s']:8.2f}x CPU time "
+              f"({pd['per_step_s'] / bk['per_step_s']:.2f}x wall)   peak memory "
               f"{pd['peak_rss_mb'] / bk['peak_rss_mb']:.2f}x less")
 
 

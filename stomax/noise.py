@@ -129,7 +129,6 @@ class PerMoleculeNoise:
         for b, (g, n) in enumerate(zip(self.generators, counts)):
             if n:
                 z = torch.randn((n, *rest), generator=g, dtype=like.dtype)
-                if n_com_dims:  # project per molecule: bit-identical whatever the padding
-                    z[:, :n_com_dims] -= z[:, :n_com_dims].mean(dim=0, keepdim=True)
-                out[b, :n] = z
+                # project per molecule: bit-identical whatever the padding
+                out[b, :n] = remove_mean(z, None, n_com_dims) if n_com_dims else z
         return out.to(like.device)
