@@ -60,9 +60,11 @@ class LazyGroup(click.Group):
             try:
                 return getattr(importlib.import_module(module), attr)
             except (ImportError, AttributeError) as exc:
-                @click.command(name, help=f"(unavailable: {exc})")
+                why = str(exc)
+
+                @click.command(name, help=f"(unavailable: {why})")
                 def broken():
-                    raise click.ClickException(f"`stomax {name}` cannot load: {exc}")
+                    raise click.ClickException(f"`stomax {name}` cannot load: {why}")
                 return broken
         return super().get_command(ctx, name)
 

@@ -22,7 +22,7 @@ from typing import Any, Callable, Sequence
 
 import torch
 
-from .errors import NonFiniteError
+from .errors import AdapterError, NonFiniteError
 from .family import all_finite
 from .noise import as_mask, remove_mean
 from .plugins import hooks
@@ -118,14 +118,16 @@ class Chain:
             return self.schedule(t)
         out = hooks().schedule(model=self.model, t=t)
         if out is None:
-            raise NonFiniteError(f"no adapter answers schedule() for {type(self.model).__name__}")
+            raise AdapterError(f"no adapter answers schedule() for {type(self.model).__name__}; "
+                               "`stomax adapters` lists the loaded ones")
         return out
 
 
 def _prediction(chain: Chain, x_t: torch.Tensor, t) -> Prediction:
     out = hooks().predict_eps(model=chain.model, x_t=x_t, t=t, context=chain.context)
     if out is None:
-        raise NonFiniteError(f"no adapter answers predict_eps() for {type(chain.model).__name__}")
+        raise AdapterError(f"no adapter answers predict_eps() for {type(chain.model).__name__}; "
+                           "`stomax adapters` lists the loaded ones")
     return out if isinstance(out, Prediction) else Prediction(eps=out)
 
 
@@ -150,7 +152,7 @@ def step(chain: Chain, x_t: torch.Tensor, t, s, *, at_t: tuple | None = None, at
     except NonFiniteError as exc:
         raise NonFiniteError(_diverged(str(exc), t, eps if not all_finite(eps) else x_t)) from None
     if out is None:
-        raise NonFiniteError(f"no sampler plugin implements a step for {sampler!r}")
+        raise AdapterError(f"no sampler plugin implements a step for {sampler!r}")
     x_s = chain.project(out.x_s) if chain.project is not None else out.x_s
     if not all_finite(x_s):
         raise NonFiniteError(_diverged(f"sampler {sampler.label()} produced a non-finite x_s", t, x_s))

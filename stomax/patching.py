@@ -15,7 +15,7 @@ import numbers
 import threading
 import types
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterator
+from typing import Any, Iterator
 
 from .adapter import Adapter, PatchPoint
 from .errors import PatchError, SamplerValueError

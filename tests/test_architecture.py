@@ -11,7 +11,6 @@ import textwrap
 from importlib import metadata
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 

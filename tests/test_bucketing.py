@@ -3,7 +3,6 @@ sampled padded, bucketed or alone, to float round-off (SPEC 5, "Testing exactnes
 network is chaotic, so per step from the same state, and over whole chains with it tamed)."""
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 

@@ -7,7 +7,6 @@ from stomax.loop import masked_projection
 from stomax.errors import SamplerValueError
 from stomax.grid import check_grid, check_snr_increasing, lattice_grid
 from stomax.noise import GlobalNoise, PerMoleculeNoise, remove_mean
-from stomax.samplers import Coefficients
 
 
 def masks(counts, n_max):

@@ -18,7 +18,7 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from .loader import (ATOM_CHARGES, MAX_N_NODES, NORM_CHARGE, NORM_ONEHOT, NORM_X, EmbeddedModel,
+from .loader import (MAX_N_NODES, NORM_CHARGE, NORM_ONEHOT, NORM_X, EmbeddedModel,
                      n_nodes_distribution)
 
 __all__ = ["sample", "draw_num_atoms", "make_grid"]
