@@ -544,3 +544,17 @@ def test_upstream_chatter_goes_to_the_bench_log(tmp_path, monkeypatch):
     monkeypatch.delenv("STOMAX_FAKE_CHATTER")
     again = bench("--samplers", "default", "--n-samples", 3, "--out", out)  # resumed, nothing printed
     assert "upstream output" not in again.output and (out / "bench.log").read_text() == log
+
+
+def test_refused_runs_leave_no_upstream_log_behind(tmp_path, monkeypatch):
+    import tempfile
+
+    monkeypatch.setenv("TMPDIR", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", None)  # re-read TMPDIR
+    monkeypatch.setenv("STOMAX_FAKE_CHATTER", "1")
+    out = tmp_path / "run"
+    bench("--samplers", "default", "--n-samples", 3, "--out", out)
+    refused = bench("--samplers", "stomax", "--n-samples", 3, "--out", out, ok=False)  # another config
+    assert refused.exit_code != 0 and "another configuration" in refused.output
+    assert list((tmp_path / "tmp").iterdir()) == []

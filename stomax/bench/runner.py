@@ -100,20 +100,23 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
     fd, upstream_log = tempfile.mkstemp(prefix="stomax-bench-", suffix=".log")
     os.close(fd)
     for spec, lab in zip(specs, labels):
-        adapter = get_adapter(spec.adapter)
         try:
+            adapter = get_adapter(spec.adapter)
             with upstream_output(upstream_log, f"loading --model {lab}"):
                 obj = adapter.load_model(spec.path, spec.checkout, "cpu" if executor == "ray" else device)
         except StomaxError as exc:
-            exc.args = (f"{exc.args[0] if exc.args else exc} (upstream output: {upstream_log})", *exc.args[1:])
+            hint = _log_hint(upstream_log)
+            if hint:
+                exc.args = (f"{exc.args[0] if exc.args else exc}{hint}", *exc.args[1:])
             raise
         except Exception as exc:  # noqa: BLE001 - a missing file, a bad checkout: say which model
             raise BenchConfigError(f"--model {lab}: adapter {spec.adapter!r} could not load the model "
-                                   f"({spec.path or 'packaged weights'}): {type(exc).__name__}: {exc} "
-                                   f"(upstream output: {upstream_log})") from exc
+                                   f"({spec.path or 'packaged weights'}): {type(exc).__name__}: {exc}"
+                                   f"{_log_hint(upstream_log)}") from exc
         adapters.append(adapter)
         loaded.append(obj)
         infos[lab] = canonical(adapter.describe_model(obj) or {})
+    upstream_text = _take_log(upstream_log)  # kept in memory until OUT is known
     datasets = {infos[lab].get("dataset") or "qm9" for lab in labels}
     if dataset is None:
         if len(datasets) > 1:
@@ -136,7 +139,7 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
         n_tmp = store.clean_temporaries()
         if n_tmp:
             echo(f"removed {n_tmp} temporary file(s) an interrupted run left in {store.root}")
-        _keep_upstream_log(upstream_log, store.root / UPSTREAM_LOG, echo)
+        _keep_upstream_log(upstream_text, store.root / UPSTREAM_LOG, echo)
 
         row_labels, todo, reused = {}, [[] for _ in specs], 0
         for i, c, key in plan.rows():
@@ -173,11 +176,28 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
     return result
 
 
-def _keep_upstream_log(tmp: str, dest: Path, echo) -> None:
-    """Append the temporary upstream log to ``OUT/bench.log``; say so when upstream printed."""
+def _printed(text: str) -> list[str]:
+    return [ln for ln in text.splitlines() if ln.strip() and not ln.startswith("--- ")]
+
+
+def _log_hint(tmp: str) -> str:
+    """`` (what the upstream code printed: LOG)`` when upstream printed something before a failed
+    load (the log is kept for the user), else "" (and the empty log is removed)."""
+    if _printed(Path(tmp).read_text(errors="replace")):
+        return f" (what the upstream code printed: {tmp})"
+    os.unlink(tmp)
+    return ""
+
+
+def _take_log(tmp: str) -> str:
     text = Path(tmp).read_text(errors="replace")
     os.unlink(tmp)
-    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.startswith("--- ")]
+    return text
+
+
+def _keep_upstream_log(text: str, dest: Path, echo) -> None:
+    """Append what upstream printed while loading to ``OUT/bench.log``, and say so."""
+    lines = _printed(text)
     if not lines:
         return
     with open(dest, "a", encoding="utf-8") as fh:
