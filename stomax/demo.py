@@ -1,4 +1,5 @@
-"""A small demo model in the upstream's own output layout, built from the user's checkout.
+"""A small demo model in the upstream's own output layout, built from the user's checkout
+(``stomax demo-model``; GeoBFN: :func:`write_geobfn_demo`).
 
 Nobody outside the authors has EDM / UniGEM weights at hand, yet ``stomax patch`` is best tried
 on the upstream's own scripts.  :func:`write_demo_model` builds the upstream model with the
@@ -255,7 +256,9 @@ if click is not None:
     @click.option("--checkout", type=click.Path(file_okay=False, exists=True), default=None,
                   help="The upstream repository root [default: $STOMAX_<REPO>_REPO].")
     @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
-                  help="Model directory to write (args.pickle, generative_model_ema.npy, generative_model.npy).")
+                  help="Model directory to write (EDM/UniGEM: args.pickle, generative_model_ema.npy, "
+                       "generative_model.npy; GeoBFN: the work directory that gets logs/<$LOGNAME>_geobfn/demo/ "
+                       "and bfn4molgen_demo.yaml).")
     @click.option("--train-steps", type=click.IntRange(min=0), default=None,
                   help=f"Train this many steps on QM9 with the checkout's own loss (EDM; ~0.1 s a step on "
                        f"a CPU); 0 = random weights [default: {DEMO_TRAIN_STEPS} for edm (random EDM "
@@ -272,9 +275,10 @@ if click is not None:
                        "the directory it runs in (write them with stomax data qm9 --edm-layout --out DATADIR).")
     @click.option("--progress/--no-progress", default=True, show_default=True)
     def demo_command(repo, checkout, out_dir, train_steps, filter_n_atoms, nf, n_layers, seed, datadir, progress):
-        """Write a small EDM / UniGEM model (random or briefly trained weights) in the upstream's own
-        output layout, built with the checkout's own code, to try `stomax patch` with the upstream's
-        eval_analyze.py or `stomax bench --model edm:OUT`.  Its molecules are not meant to be good."""
+        """Write a small EDM / UniGEM / GeoBFN model (random or briefly trained weights) in the
+        upstream's own output layout, built with the checkout's own code, to try `stomax patch` with
+        the upstream's own scripts (EDM: eval_analyze.py) or `stomax bench --model edm:OUT`.  Its
+        molecules are not meant to be good."""
         import os
 
         if checkout is None:
