@@ -23,15 +23,21 @@ def _stamp() -> str:
 
 
 @contextlib.contextmanager
-def upstream_output(log: str | os.PathLike | None, what: str = "", *, fd: bool = False) -> Iterator[TextIO | None]:
-    """Within the block, stdout, stderr and warnings go to ``log`` (appended); ``log=None``
-    leaves everything as it is.  Yields the open log file (or None)."""
+def upstream_output(log: str | os.PathLike | TextIO | None, what: str = "", *,
+                    fd: bool = False) -> Iterator[TextIO | None]:
+    """Within the block, stdout, stderr and warnings go to ``log`` (a path, appended, or an
+    open text stream such as ``io.StringIO``); ``log=None`` leaves everything as it is.  Yields
+    the stream written to (or None).  ``fd=True`` needs a real file."""
     if log is None:
         yield None
         return
-    path = Path(log)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a", buffering=1, encoding="utf-8", errors="replace") as fh:
+    if hasattr(log, "write"):
+        opened = contextlib.nullcontext(log)
+    else:
+        path = Path(log)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        opened = open(path, "a", buffering=1, encoding="utf-8", errors="replace")
+    with opened as fh:
         fh.write(f"--- {_stamp()} {what}\n".replace("  ", " "))
         saved_fds = []
         if fd:

@@ -46,3 +46,14 @@ def test_none_changes_nothing(capsys):
     with upstream_output(None) as fh:
         print("visible")
     assert fh is None and capsys.readouterr().out == "visible\n"
+
+
+def test_an_open_stream_collects_the_block():
+    import io
+
+    buf = io.StringIO()
+    with upstream_output(buf, "in memory"):
+        print("kept in memory")
+        warnings.warn("old code", SyntaxWarning)
+    assert "in memory" in buf.getvalue() and "kept in memory" in buf.getvalue() and "SyntaxWarning" in buf.getvalue()
+    assert not buf.closed

@@ -2,6 +2,7 @@
 tables and figure), used by the command line and callable from Python."""
 from __future__ import annotations
 
+import io
 import os
 import tempfile
 from pathlib import Path
@@ -97,8 +98,7 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
     labels = unique_labels(specs)
     # what upstream code prints while it is imported and built (EDM: its noise schedule, old
     # SyntaxWarnings) goes to a log, moved to OUT/bench.log once OUT is known
-    fd, upstream_log = tempfile.mkstemp(prefix="stomax-bench-", suffix=".log")
-    os.close(fd)
+    upstream_log = io.StringIO()
     for spec, lab in zip(specs, labels):
         try:
             adapter = get_adapter(spec.adapter)
@@ -116,7 +116,7 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
         adapters.append(adapter)
         loaded.append(obj)
         infos[lab] = canonical(adapter.describe_model(obj) or {})
-    upstream_text = _take_log(upstream_log)  # kept in memory until OUT is known
+    upstream_text = upstream_log.getvalue()  # kept in memory until OUT is known
     datasets = {infos[lab].get("dataset") or "qm9" for lab in labels}
     if dataset is None:
         if len(datasets) > 1:
@@ -180,19 +180,16 @@ def _printed(text: str) -> list[str]:
     return [ln for ln in text.splitlines() if ln.strip() and not ln.startswith("--- ")]
 
 
-def _log_hint(tmp: str) -> str:
+def _log_hint(buffer: io.StringIO) -> str:
     """`` (what the upstream code printed: LOG)`` when upstream printed something before a failed
-    load (the log is kept for the user), else "" (and the empty log is removed)."""
-    if _printed(Path(tmp).read_text(errors="replace")):
-        return f" (what the upstream code printed: {tmp})"
-    os.unlink(tmp)
-    return ""
-
-
-def _take_log(tmp: str) -> str:
-    text = Path(tmp).read_text(errors="replace")
-    os.unlink(tmp)
-    return text
+    load (written to a temporary file for the user), else ""."""
+    text = buffer.getvalue()
+    if not _printed(text):
+        return ""
+    fd, path = tempfile.mkstemp(prefix="stomax-bench-", suffix=".log")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    return f" (what the upstream code printed: {path})"
 
 
 def _keep_upstream_log(text: str, dest: Path, echo) -> None:
