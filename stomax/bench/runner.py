@@ -10,7 +10,7 @@ from typing import Callable, Sequence
 
 from .._log import upstream_output
 from ..errors import StomaxError
-from .evaluation import data_row as evaluation_data_row
+from .evaluation import training_sample_row
 from .evaluation import evaluate_cell
 from .executors import EXECUTORS, check_ray_address, import_ray, run_local, run_ray
 from .grid import BenchConfigError, expand, parse_param, parse_samplers, parse_seeds, parse_steps
@@ -129,7 +129,7 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
     if shard_size is None:
         shard_size = int(existing["config"]["shard_size"]) if existing else DEFAULT_SHARD_SIZE
     plan = BenchPlan(models=specs, cells=cells, seeds=seed_list, n_samples=int(n_samples),
-                     dataset=dataset, shard_size=int(shard_size), model_infos=infos)
+                     dataset=dataset, shard_size=int(shard_size), batch_size=int(batch_size), model_infos=infos)
     run_hash = plan.run_hash()
     if out_dir is None:
         out_dir = Path("stomax-bench") / f"{'+'.join(dict.fromkeys(m.adapter for m in specs))}-{run_hash[:10]}"
@@ -232,7 +232,7 @@ def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = Fal
     title = header(plan, rows, protocol)
     figures = draw_interpolation(rows, store.root, title=plan.dataset.upper())
     n_data = max(plan.n_samples * len(plan.seeds), DATA_ROW_MOLECULES)
-    data = evaluation_data_row(store, plan.dataset, n_data, protocol=protocol) if data_row else None
+    data = training_sample_row(store, plan.dataset, n_data, protocol=protocol) if data_row else None
     rep = write_reports(store, plan, rows, run_hash=run_hash, protocol=protocol, figures=figures,
                         data=data)
     echo(rep["markdown"])
