@@ -2,6 +2,7 @@
 tables and figure), used by the command line and callable from Python."""
 from __future__ import annotations
 
+import io
 import os
 import tempfile
 from pathlib import Path
@@ -97,23 +98,25 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
     labels = unique_labels(specs)
     # what upstream code prints while it is imported and built (EDM: its noise schedule, old
     # SyntaxWarnings) goes to a log, moved to OUT/bench.log once OUT is known
-    fd, upstream_log = tempfile.mkstemp(prefix="stomax-bench-", suffix=".log")
-    os.close(fd)
+    upstream_log = io.StringIO()
     for spec, lab in zip(specs, labels):
-        adapter = get_adapter(spec.adapter)
         try:
+            adapter = get_adapter(spec.adapter)
             with upstream_output(upstream_log, f"loading --model {lab}"):
                 obj = adapter.load_model(spec.path, spec.checkout, "cpu" if executor == "ray" else device)
         except StomaxError as exc:
-            exc.args = (f"{exc.args[0] if exc.args else exc} (upstream output: {upstream_log})", *exc.args[1:])
+            hint = _log_hint(upstream_log)
+            if hint:
+                exc.args = (f"{exc.args[0] if exc.args else exc}{hint}", *exc.args[1:])
             raise
         except Exception as exc:  # noqa: BLE001 - a missing file, a bad checkout: say which model
             raise BenchConfigError(f"--model {lab}: adapter {spec.adapter!r} could not load the model "
-                                   f"({spec.path or 'packaged weights'}): {type(exc).__name__}: {exc} "
-                                   f"(upstream output: {upstream_log})") from exc
+                                   f"({spec.path or 'packaged weights'}): {type(exc).__name__}: {exc}"
+                                   f"{_log_hint(upstream_log)}") from exc
         adapters.append(adapter)
         loaded.append(obj)
         infos[lab] = canonical(adapter.describe_model(obj) or {})
+    upstream_text = upstream_log.getvalue()  # kept in memory until OUT is known
     datasets = {infos[lab].get("dataset") or "qm9" for lab in labels}
     if dataset is None:
         if len(datasets) > 1:
@@ -136,7 +139,7 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
         n_tmp = store.clean_temporaries()
         if n_tmp:
             echo(f"removed {n_tmp} temporary file(s) an interrupted run left in {store.root}")
-        _keep_upstream_log(upstream_log, store.root / UPSTREAM_LOG, echo)
+        _keep_upstream_log(upstream_text, store.root / UPSTREAM_LOG, echo)
 
         row_labels, todo, reused = {}, [[] for _ in specs], 0
         for i, c, key in plan.rows():
@@ -173,11 +176,25 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
     return result
 
 
-def _keep_upstream_log(tmp: str, dest: Path, echo) -> None:
-    """Append the temporary upstream log to ``OUT/bench.log``; say so when upstream printed."""
-    text = Path(tmp).read_text(errors="replace")
-    os.unlink(tmp)
-    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.startswith("--- ")]
+def _printed(text: str) -> list[str]:
+    return [ln for ln in text.splitlines() if ln.strip() and not ln.startswith("--- ")]
+
+
+def _log_hint(buffer: io.StringIO) -> str:
+    """`` (what the upstream code printed: LOG)`` when upstream printed something before a failed
+    load (written to a temporary file for the user), else ""."""
+    text = buffer.getvalue()
+    if not _printed(text):
+        return ""
+    fd, path = tempfile.mkstemp(prefix="stomax-bench-", suffix=".log")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    return f" (what the upstream code printed: {path})"
+
+
+def _keep_upstream_log(text: str, dest: Path, echo) -> None:
+    """Append what upstream printed while loading to ``OUT/bench.log``, and say so."""
+    lines = _printed(text)
     if not lines:
         return
     with open(dest, "a", encoding="utf-8") as fh:
