@@ -239,7 +239,7 @@ class GeoBFNAdapter(Adapter):
         cfg_file = next((p / "config.yaml" for p in [ckpt_path.parent, *ckpt_path.parents][:3]
                          if (p / "config.yaml").is_file()), None)
         cfg = yaml.safe_load(cfg_file.read_text()) if cfg_file else {}
-        base = _read_upstream_config(checkout)
+        base = read_upstream_config(checkout)
         for section in ("dataset", "dynamics"):
             cfg[section] = {**(base.get(section) or {}), **(cfg.get(section) or {})}
         dyn, ds = cfg["dynamics"], cfg["dataset"]
@@ -346,7 +346,7 @@ def _full_edges(sizes) -> torch.Tensor:
     return torch.cat(parts, dim=1) if parts else torch.zeros((2, 0), dtype=torch.long)
 
 
-def _read_upstream_config(checkout) -> dict:
+def read_upstream_config(checkout) -> dict:
     """The checkout's ``configs/bfn4molgen.yaml`` with GeoBFN's custom tags (``!ENV``, ``!SUB``,
     ``!PATHJOIN``) read as plain values (``${name:-default}`` -> default); {} if unreadable."""
     import re

@@ -125,8 +125,8 @@ class Adapter:
             raise PatchError(f"{path} is not a directory")
         missing = [m for m in self.checkout_markers if not (path / m).exists()]
         if missing:
-            raise PatchError(f"{path} does not look like a {self.name} checkout "
-                             f"(missing {', '.join(missing)}); pass the repository root with --path")
+            raise PatchError(f"{path} does not look like a checkout of {self.name} (missing {', '.join(missing)}); "
+                             "pass its repository root (--path for stomax patch, --checkout for stomax bench)")
         src = (path / self.module_file).read_text(encoding="utf-8", errors="replace")
         gone = [m for m in self.patch_markers if m not in src]
         if gone:

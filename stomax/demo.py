@@ -216,7 +216,7 @@ def write_geobfn_demo(checkout, out, *, hidden_nf: int = 32, n_layers: int = 2, 
     if not (root / "core" / "model" / "bfn" / "bfn_base.py").is_file() or not cfg_file.is_file():
         raise DemoError(f"--checkout {checkout}: not a GeoBFN checkout (no core/model/bfn/bfn_base.py or "
                         "configs/bfn4molgen.yaml); pass the repository root")
-    base = geobfn._read_upstream_config(root)
+    base = geobfn.read_upstream_config(root)
     dyn = dict(base.get("dynamics") or {})
     dyn.update(hidden_nf=int(hidden_nf), n_layers=int(n_layers))
     with upstream_output(os.devnull, "import GeoBFN"):

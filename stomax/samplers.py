@@ -162,10 +162,9 @@ class Sampler:
             x0_hat = family.x0_from_eps(x_t, eps_hat, mu_t, sigma_t)
         x_s = family.family_step(x0_hat, eps_hat, mu_s, gamma, var, noise)
         if not family.all_finite(x_s):
-            raise NonFiniteError(f"sampler {self.label()} produced a non-finite x_s (overflow: "
-                                 f"|x_t| up to {x_t.abs().max().item():.3g}, |eps_hat| up to "
-                                 f"{eps_hat.abs().max().item():.3g} in {x_t.dtype}); use float32/float64 "
-                                 "inputs of a sane size")
+            raise NonFiniteError(f"sampler {self.label()} produced a non-finite x_s: the values overflow "
+                                 f"{x_t.dtype} (|x_t| up to {x_t.abs().max().item():.3g}, |eps_hat| up to "
+                                 f"{eps_hat.abs().max().item():.3g})")
         return StepOutput(x_s, x0_hat)
 
     # -------------------------------------------------------------------- describing

@@ -68,8 +68,13 @@ def _ray_worker(task: dict, plugins: list, device: str) -> tuple[dict, dict]:
     m = task["model"]
     key = (m["adapter"], m.get("path"), m.get("checkout"), device)
     if key not in _WORKER_MODELS:
+        import io
+
+        from .._log import upstream_output
+
         adapter = get_adapter(m["adapter"])
-        _WORKER_MODELS[key] = (adapter, adapter.load_model(m.get("path"), m.get("checkout"), device))
+        with upstream_output(io.StringIO(), "loading the model (worker)"):  # the driver logged it already
+            _WORKER_MODELS[key] = (adapter, adapter.load_model(m.get("path"), m.get("checkout"), device))
     adapter, model = _WORKER_MODELS[key]
     task = {**task, "device": device, "executor": "ray"}
     return sample_shard(adapter, model, task)
