@@ -36,6 +36,7 @@ from stomax import loop
 from stomax.adapter import Adapter, LoadedModel, PatchPoint
 from stomax.errors import AdapterError, PatchError, SamplerValueError
 from stomax.grid import lattice_grid
+from stomax.buckets import buckets, unbucket
 from stomax.noise import PerMoleculeNoise, as_mask, draw_num_atoms
 
 from stomax import compat
@@ -396,22 +397,6 @@ def _bucket_option(ap, args, kwargs) -> bool:
     return ap.rng == "per_molecule" if choice == "auto" else bool(choice)
 
 
-def buckets(node_mask: torch.Tensor, enabled: bool = True):
-    """``[(rows, n_atoms), ...]``: the molecules of a padded batch grouped by atom count (real
-    atoms first in every row, as upstream builds its masks), or None when there is nothing to
-    gain (bucketing off, or every molecule already fills the padded size) or the masks are not
-    prefix masks."""
-    if not enabled:
-        return None
-    m = node_mask.reshape(node_mask.shape[0], -1) > 0.5
-    counts = m.sum(dim=1)
-    N = m.shape[1]
-    if bool((counts == N).all()) or not torch.equal(m, torch.arange(N, device=m.device) < counts[:, None]):
-        return None
-    return [(torch.nonzero(counts == n).flatten().cpu(), int(n)) for n in torch.unique(counts).tolist() if n > 0] \
-        if bool((counts > 0).all()) else None
-
-
 def _sub_batch(args, kwargs, rows, n, N):
     """The other ``sample`` arguments for a bucket: ``edge_mask`` (B N N, 1) and ``context``
     (B, N, c) cut to the bucket's rows and size."""
@@ -425,28 +410,6 @@ def _sub_batch(args, kwargs, rows, n, N):
     args = tuple(cut(i, v) for i, v in enumerate(args))
     kwargs = {k: cut(names.index(k), v) if k in names else v for k, v in kwargs.items()}
     return args, kwargs
-
-
-def unbucket(parts, plan, B: int, N: int):
-    """Join the buckets' outputs into what one padded call returns: per-atom tensors (bucket,
-    n, ...) padded with zeros to (B, N, ...) in the original row order, per-molecule tensors
-    (bucket, ...) in row order; tuples, lists and dicts member by member."""
-    first = parts[0]
-    if isinstance(first, torch.Tensor):
-        if first.dim() >= 2 and all(p.shape[1] == n for p, (_, n) in zip(parts, plan)):
-            out = first.new_zeros((B, N, *first.shape[2:]))
-            for p, (rows, n) in zip(parts, plan):
-                out[rows.to(out.device), :n] = p
-            return out
-        out = first.new_zeros((B, *first.shape[1:]))
-        for p, (rows, _) in zip(parts, plan):
-            out[rows.to(out.device)] = p
-        return out
-    if isinstance(first, dict):
-        return {k: unbucket([p[k] for p in parts], plan, B, N) for k in first}
-    if isinstance(first, (tuple, list)):
-        return type(first)(unbucket([p[i] for p in parts], plan, B, N) for i in range(len(first)))
-    return first
 
 
 ADAPTER = EDMAdapter()

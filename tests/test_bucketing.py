@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import stomax
-from stomax_adapters.edm import buckets, unbucket
+from stomax.buckets import buckets, unbucket
 
 SIZES = (4, 9, 6, 9, 4, 7)  # molecules of four atom counts, padded to N
 N = 10
