@@ -23,10 +23,10 @@ from conftest import upstream_repo
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
-def _walkthrough_block() -> str:
+def _walkthrough_block(marker: str = "demo walk-through") -> str:
     text = README.read_text()
-    m = re.search(r"<!-- demo walk-through[^>]*-->\s*```bash\n(.*?)```", text, re.S)
-    assert m, "README.md lost its demo walk-through block"
+    m = re.search(r"<!-- " + marker + r"[^>]*-->\s*```bash\n(.*?)```", text, re.S)
+    assert m, f"README.md lost its {marker} block"
     return m.group(1)
 
 
@@ -130,3 +130,33 @@ def test_geobfn_demo_model_loads_and_samples_through_the_adapter(tmp_path):
 
     mols = ADAPTER.sample_molecules(model, 4, stomax.sampler("stomax"), n_steps=10, seed=0)
     assert mols["positions"].shape[0] == 4 and torch.isfinite(torch.as_tensor(mols["positions"])).all()
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_readme_geobfn_walkthrough_with_geobfns_own_script(tmp_path):
+    """The README's GeoBFN block, as written, on a fresh clone: GeoBFN's own geobfn_train.py
+    --test samples the demo model with StoMax (banner), and unpatch leaves the clone clean."""
+    import importlib.util
+
+    missing = [m for m in ("pytorch_lightning", "torch_geometric", "torchdiffeq", "absl", "wandb")
+               if importlib.util.find_spec(m) is None]
+    if missing:
+        pytest.skip(f"GeoBFN's own script needs {', '.join(missing)} (pip install pytorch_lightning "
+                    "torch_geometric torchdiffeq absl-py wandb)")
+    clone = _fresh_clone(upstream_repo("geobfn"), tmp_path / "GeoBFN")
+    env = dict(os.environ, STOMAX_GEOBFN_REPO=str(clone), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1",
+               WANDB_MODE="offline", WANDB_SILENT="true")
+    env.pop("STOMAX_PATCH", None)
+    script = f'set -euo pipefail\nstomax() {{ "{sys.executable}" -m stomax "$@"; }}\n' \
+        f'python() {{ "{sys.executable}" "$@"; }}\n' + _walkthrough_block("geobfn demo walk-through")
+    res = subprocess.run(["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True,
+                         timeout=900)
+    out = res.stdout + res.stderr
+    print("\n".join(ln for ln in out.splitlines() if ln.startswith(("stomax:", "wrote", "patched", "restored"))
+                    or "atm_stable" in ln))
+    assert res.returncode == 0, out[-4000:]
+    assert "stomax: geobfn bfn4MolEGNN samples with stomax" in res.stderr
+    assert "atm_stable" in out and "restored" in res.stdout
+    assert res.stdout.rstrip().splitlines()[-1].startswith("restored")
+    assert _git(clone, "status", "--porcelain") == ""

@@ -16,8 +16,9 @@ def data_group():
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Output directory.  With --edm-layout use CHECKOUT/qm9/temp for an EDM or UniGEM checkout.")
 @click.option("--edm-layout", is_flag=True,
-              help="Also write OUT/qm9/{train,valid,test}.npz (EDM, UniGEM, GeoBFN; about 110 MB) and "
-                   "OUT/qm9_smiles.pickle (EDM's novelty reference, about 4 MB).")
+              help="Also write OUT/qm9/{train,valid,test}.npz (EDM, UniGEM, GeoBFN; about 110 MB), "
+                   "OUT/qm9_smiles.pickle (EDM's novelty reference, about 4 MB) and the same SMILES as "
+                   "OUT/qm9/processed/all_smiles.pkl (GeoBFN's).")
 @click.option("--arrays/--no-arrays", default=None,
               help="Write OUT/qm9_<split>.npz molecule arrays for stomax eval (about 112 MB) "
                    "[default: yes, except with --edm-layout].")
@@ -48,7 +49,8 @@ def _write_qm9(qm9, out_dir, edm_layout, write_arrays, splits, no_smiles, force)
     for key, (path, what) in res.items():
         size = os.path.getsize(path)
         total[what] = total.get(what, 0) + size
-        note = "  (EDM's novelty reference: the SMILES of the train split)" if key == "edm:smiles" else ""
+        note = {"edm:smiles": "  (EDM's novelty reference: the SMILES of the train split)",
+                "edm:geobfn_smiles": "  (the same, where GeoBFN's validation callback looks for it)"}.get(key, "")
         if what == "repaired":
             note += "  (its content no longer matched what was written: damaged or edited; written again)"
         click.echo(f"{what:8s} {size / 1e6:7.1f} MB  {path}{note}")

@@ -366,7 +366,8 @@ def edm_arrays(split: str) -> dict[str, np.ndarray]:
 
 
 def write_edm_layout(out_dir, splits=SPLITS, smiles: bool = True, force: bool = False) -> dict:
-    """Write ``OUT/qm9/{train,valid,test}.npz`` and ``OUT/qm9_smiles.pickle``.
+    """Write ``OUT/qm9/{train,valid,test}.npz``, ``OUT/qm9_smiles.pickle`` and (GeoBFN's)
+    ``OUT/qm9/processed/all_smiles.pkl``.
 
     EDM and UniGEM read ``qm9/temp/qm9/<split>.npz`` and
     ``qm9/temp/qm9_smiles.pickle`` relative to the checkout, so use
@@ -400,16 +401,19 @@ def write_edm_layout(out_dir, splits=SPLITS, smiles: bool = True, force: bool = 
         files[path.name] = _atomic_save(path, **edm_arrays(split))
         record()
         written[split] = (path, "repaired" if why == "damaged" and same_source else "written")
-    if smiles:
-        path = out / "qm9_smiles.pickle"
+    # the train split's SMILES where EDM's eval_analyze.py (qm9_smiles.pickle, else 38 minutes to
+    # build) and GeoBFN's validation callback (processed/all_smiles.pkl under its datadir, whose
+    # first build leaks two file descriptors per molecule and dies at the usual 20,000) look
+    for key, path in (("smiles", out / "qm9_smiles.pickle"),
+                      ("geobfn_smiles", out / "qm9" / "processed" / "all_smiles.pkl")) if smiles else ():
         why = _check_kept(path, files.get(path.name))
         if why is None and not force and old.get("smiles") == stamp["smiles"]:
-            written["smiles"] = (path, "kept")
+            written[key] = (path, "kept")
         else:
             write_bytes_atomic(path, pickle.dumps(list(train_smiles())))
             files[path.name] = sha256_file(path)
             record()
-            written["smiles"] = (path, "repaired" if why == "damaged" and same_source else "written")
+            written[key] = (path, "repaired" if why == "damaged" and same_source else "written")
     record()
     return written
 
