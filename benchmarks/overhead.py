@@ -15,7 +15,8 @@ import time
 import torch
 
 import stomax
-from stomax.core import StepState, reverse_step
+from stomax.loop import StepState, masked_projection
+from stomax.plugins import hooks
 from stomax.noise import remove_mean
 from stomax.samplers import Coefficients
 
@@ -58,21 +59,25 @@ def main() -> None:
     as_, ss = torch.full((B, 1, 1), 0.61), torch.full((B, 1, 1), (1 - 0.61**2) ** 0.5)
     default = stomax.sampler("default")
     coeffs = Coefficients(at, st_, as_, ss)
-    state = StepState(x, node_mask, 3)
+    state = StepState(x)
+    project = masked_projection(node_mask, 3)
+
+    def hooked():  # what loop.step does around the network call: the step hook, mask, zero CoM
+        return project(hooks().step(state=state, eps_hat=eps, coeffs=coeffs, noise=z, sampler=default).x_s)
 
     ref = native_edm_step(x, eps, at, st_, as_, ss, z, node_mask)
-    ours = reverse_step(state, eps, coeffs, z, default)
+    ours = hooked()
     maxdiff = (ref - ours).abs().max().item()
 
     t_native = best_of(lambda: native_edm_step(x, eps, at, st_, as_, ss, z, node_mask), a.repeats)
     t_plain = best_of(lambda: default.step(x, eps, at, st_, as_, ss, z), a.repeats)
-    t_hooked = best_of(lambda: reverse_step(state, eps, coeffs, z, default), a.repeats)
+    t_hooked = best_of(hooked, a.repeats)
     print(f"stomax step overhead — batch {B} x {N} atoms x {D} channels, float32, "
           f"{a.threads} thread(s), {platform.processor() or platform.machine()}, torch {torch.__version__}")
     print(f"  native EDM posterior step (mask + re-centre)      {t_native * 1e6:8.1f} us")
     print(f"  stomax Sampler.step (formula + checks only)       {t_plain * 1e6:8.1f} us")
-    print(f"  stomax reverse_step (hook + mask + re-centre)     {t_hooked * 1e6:8.1f} us")
-    print(f"  ratio reverse_step / native                       {t_hooked / t_native:8.2f}x")
+    print(f"  stomax step hook + mask + re-centre (loop.step)   {t_hooked * 1e6:8.1f} us")
+    print(f"  ratio stomax / native                             {t_hooked / t_native:8.2f}x")
     print(f"  max |stomax default - native| on this step        {maxdiff:8.2e}")
     print("  (an EDM network call on this batch costs milliseconds to seconds; see "
           "benchmarks/overhead_edm.py for whole-sample ratios)")

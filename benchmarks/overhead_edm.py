@@ -34,7 +34,6 @@ def main(argv=None) -> float:
     import torch
 
     import stomax
-    from stomax import compat
     import upstream_models
 
     torch.set_num_threads(a.threads)
