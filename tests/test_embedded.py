@@ -207,13 +207,97 @@ def test_training_timesteps_uniform_and_low_t_mixture():
     assert parse_low_t(None) is None
 
 
+def test_spring_energy_matches_pairwise_sum_and_is_invariant():
+    from stomax.embedded.train import SPRING_K0, spring_energy
+
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(3, 7, 3, generator=g, dtype=torch.float64)
+    x_hat = x + 0.3 * torch.randn(3, 7, 3, generator=g, dtype=torch.float64)
+    e = spring_energy(x, x_hat)
+    for b in range(3):   # the written-out double sum, k = 42 exp(-d) / n
+        ref = 0.0
+        for i in range(7):
+            for j in range(7):
+                if i != j:
+                    d, dh = float((x[b, i] - x[b, j]).norm()), float((x_hat[b, i] - x_hat[b, j]).norm())
+                    ref += 0.5 * SPRING_K0 * math.exp(-d) / 7 * (d - dh) ** 2
+        assert e[b].item() == pytest.approx(ref, rel=1e-10)
+    # only the geometry counts: a rotated / reflected / shifted copy of x costs nothing
+    r = _random_rotation(g)
+    assert torch.allclose(spring_energy(x, -(x @ r.T) + 2.5), torch.zeros(3, dtype=torch.float64),
+                          atol=1e-12)
+    # finite gradients, also through the zero-length diagonal
+    xh = x_hat.clone().requires_grad_(True)
+    spring_energy(x, xh).sum().backward()
+    assert torch.isfinite(xh.grad).all() and xh.grad.abs().sum() > 0
+
+
+def test_training_loss_options_energy_min_snr_and_clip():
+    from stomax.embedded.train import clip_threshold, diffusion_loss, spring_energy
+    from stomax.embedded.model import remove_mean
+
+    class Fixed(torch.nn.Module):   # a "network" whose eps prediction is a known function of z
+        def forward(self, x, h, t, nm):
+            return 0.5 * x, 0.25 * h
+
+    sched = Schedule(1000)
+    g0 = torch.Generator().manual_seed(3)
+    x = remove_mean(torch.randn(4, 6, 3, generator=g0), torch.ones(4, 6, dtype=torch.bool))
+    h = torch.randn(4, 6, 6, generator=g0)
+
+    def loss(**kw):
+        return diffusion_loss(Fixed(), sched, x, h, torch.Generator().manual_seed(9), **kw)
+
+    # replay the draws to rebuild the loss by hand
+    g = torch.Generator().manual_seed(9)
+    t = torch.randint(0, 1001, (4,), generator=g)
+    ex = remove_mean(torch.randn(4, 6, 3, generator=g), torch.ones(4, 6, dtype=torch.bool))
+    eh = torch.randn(4, 6, 6, generator=g)
+    mu, sigma = (v.view(4, 1, 1) for v in sched.at(t))
+    zx, zh = mu * x + sigma * ex, mu * h + sigma * eh
+    px, ph = 0.5 * zx, 0.25 * zh
+    ex_err, eh_err = ((px - ex) ** 2).sum((1, 2)) / 54, ((ph - eh) ** 2).sum((1, 2)) / 54
+    snr = torch.tensor(sched.alphas2 / (1 - sched.alphas2))[t].float()
+    e = spring_energy(x, (zx - sigma * px) / mu)     # x0_hat in the direct form
+    parts = {}
+    assert loss(parts=parts).item() == pytest.approx((ex_err + eh_err).mean().item(), rel=1e-6)
+    assert parts["eps_mse"] == pytest.approx((ex_err + eh_err).mean().item(), rel=1e-6)
+    assert loss(energy_weight=0.05).item() == pytest.approx(
+        (eh_err + 0.05 * snr * e).mean().item(), rel=1e-4)
+    assert loss(energy_weight=0.05, energy_mode="add").item() == pytest.approx(
+        (ex_err + eh_err + 0.05 * snr * e).mean().item(), rel=1e-4)
+    w = snr.clamp(max=5.0) / snr
+    assert loss(min_snr=5.0).item() == pytest.approx(((ex_err + eh_err) * w).mean().item(), rel=1e-6)
+    assert (w < 1).any()   # the draw holds low-noise steps that min-SNR down-weights
+    with pytest.raises(ValueError, match="energy_mode"):
+        loss(energy_weight=0.1, energy_mode="both")
+    # gradient clip: a fixed norm, or EDM-style adaptive once 10 norms are known
+    assert clip_threshold([5.0] * 20, 1.0) == 1.0
+    assert clip_threshold([5.0] * 9) == 1e3
+    norms = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0]
+    assert clip_threshold(norms) == pytest.approx(1.5 * 5.5 + 2 * float(np.std(norms)))
+
+
+def test_training_lr_warmup_then_cosine():
+    import argparse
+
+    from stomax.embedded.train import lr_at
+
+    a = argparse.Namespace(lr=3e-4, min_lr=1e-5, warmup=100, decay_steps=1100)
+    assert lr_at(0, a) == pytest.approx(3e-6) and lr_at(49, a) == pytest.approx(1.5e-4)
+    assert lr_at(100, a) == pytest.approx(3e-4)
+    assert lr_at(600, a) == pytest.approx(1e-5 + 0.5 * (3e-4 - 1e-5))
+    assert lr_at(1100, a) == lr_at(5000, a) == 1e-5
+
+
 def test_training_resumes_exactly_and_logs_its_phases(tmp_path, one_torch_thread):
     import json
 
     from stomax.embedded.train import main as train
 
     common = ["--hidden", "16", "--layers", "1", "--batch-size", "8", "--warmup", "2",
-              "--decay-steps", "6", "--log-every", "2", "--low-t", "0.5,100"]
+              "--decay-steps", "6", "--log-every", "2", "--low-t", "0.5,100",
+              "--energy-loss", "0.05", "--clip-grad", "1.0"]
     straight, split = tmp_path / "straight", tmp_path / "split"
     train(["--out", str(straight), "--max-steps", "6", *common])
     train(["--out", str(split), "--max-steps", "3", *common])
@@ -233,7 +317,11 @@ def test_training_resumes_exactly_and_logs_its_phases(tmp_path, one_torch_thread
         with pytest.raises(SystemExit, match=msg):
             train(["--out", str(tmp_path / "bad"), "--device", bad, *common])
     loss = (split / "loss.csv").read_text().splitlines()
-    assert loss[0] == "step,wall_s,loss,lr" and [r.split(",")[0] for r in loss[1:]] == ["2", "4", "6"]
+    assert loss[0] == "step,wall_s,loss,lr,eps_mse" and [r.split(",")[0] for r in loss[1:]] == ["2", "4", "6"]
+    for bad, msg in ((["--energy-loss", "-1"], "--energy-loss"), (["--min-snr", "0"], "--min-snr"),
+                     (["--clip-grad", "-2"], "--clip-grad")):
+        with pytest.raises(SystemExit, match=msg):
+            train(["--out", str(tmp_path / "bad"), *common, *bad])
 
 
 def test_learning_curve_rows_from_a_bench_run(tmp_path):

@@ -16,6 +16,9 @@ Data: ``stomax.data.qm9.load_split('train')`` (EDM's 100k split).  Batches hold 
 the same atom count (bucketed by size, shuffled per epoch), so no padding is computed.
 Loss (EDM's l2 training loss): t ~ U{0..T}, z = mu_t [x, h] + sigma_t eps with eps_x in the
 zero-CoM subspace, per-molecule squared error divided by N (3 + F), averaged over the batch.
+Options: ``--energy-loss W`` (the spring energy of Kaba, Sareen et al. 2025 on the predicted clean
+positions, see :func:`spring_energy`), ``--min-snr GAMMA`` (min-SNR-gamma weighting),
+``--clip-grad NORM`` (a fixed gradient-norm clip instead of the adaptive one).
 """
 from __future__ import annotations
 
@@ -91,6 +94,16 @@ def lr_at(step, args):
     return args.min_lr + 0.5 * (args.lr - args.min_lr) * (1 + math.cos(math.pi * p))
 
 
+def clip_threshold(recent_norms, fixed=None) -> float:
+    """Gradient-norm clip: ``fixed`` when given, else adaptive in EDM's spirit (1.5 x mean + 2 x
+    std of the recent, already clipped, norms; 1e3 until 10 are known)."""
+    if fixed is not None:
+        return float(fixed)
+    if len(recent_norms) < 10:
+        return 1e3
+    return float(1.5 * np.mean(recent_norms) + 2 * np.std(recent_norms))
+
+
 def parse_low_t(spec):
     """``"P,TMAX"`` -> (P, TMAX): draw t from {0..TMAX} with probability P, else from {0..T}."""
     if not spec:
@@ -115,8 +128,43 @@ def draw_t(B, T, gen, low_t=None):
     return t
 
 
-def diffusion_loss(model, sched, x, h, gen, low_t=None):
+#: spring constant scale of the ``exp_dist`` energy loss (Kaba, Sareen et al. 2025, EDM setting)
+SPRING_K0 = 42.0
+ENERGY_MODES = ("replace", "add")
+
+
+def pair_distances(x: torch.Tensor) -> torch.Tensor:
+    """(B, n, 3) -> (B, n, n) distances; the (zero) diagonal carries no gradient."""
+    diff = x.unsqueeze(2) - x.unsqueeze(1)
+    return (diff * diff).sum(-1).clamp_min(1e-12).sqrt()
+
+
+def spring_energy(x: torch.Tensor, x_hat: torch.Tensor, k0: float = SPRING_K0) -> torch.Tensor:
+    """Spring energy of the predicted positions ``x_hat`` against the true ``x`` (both (B, n, 3),
+    one molecule per row, no padding), per molecule:
+
+        E = sum_{i != j} 1/2 k_ij (d_ij - d^_ij)^2,    k_ij = k0 exp(-d_ij) / n
+
+    with d the true and d^ the predicted interatomic distances (every ordered pair, as over a
+    complete graph).  Invariant to rotating, reflecting or translating ``x_hat``: only the
+    geometry is penalised, and close pairs (bonds) most."""
+    n = x.shape[1]
+    d, d_hat = pair_distances(x), pair_distances(x_hat)
+    off = ~torch.eye(n, dtype=torch.bool, device=x.device)
+    return (0.5 * k0 * torch.exp(-d) / n * (d - d_hat) ** 2 * off).sum((1, 2))
+
+
+def diffusion_loss(model, sched, x, h, gen, low_t=None, energy_weight=0.0, energy_mode="replace",
+                   min_snr=None, parts=None):
     """EDM l2 loss on one same-size batch. x (B,n,3) zero-CoM, h (B,n,F).
+
+    ``energy_weight`` > 0 adds the spring energy loss on x0_hat = (z_t - sigma_t eps_hat) / alpha_t
+    (:func:`spring_energy`), weighted alpha_t^2 / sigma_t^2 (which puts it on the scale of an
+    eps error) x ``energy_weight``; ``energy_mode="replace"`` drops the position eps-MSE for it
+    (the reference code's form: features keep their eps-MSE), ``"add"`` keeps both.
+    ``min_snr`` = gamma weights each molecule's loss min(SNR_t, gamma) / SNR_t (Hang et al.
+    2023, eps-prediction form; SNR = alpha^2 / sigma^2), i.e. low-noise steps weigh less.
+    ``parts`` (a dict) receives the batch's plain eps-MSE under ``"eps_mse"``.
 
     Every random draw comes from the CPU generator ``gen`` (then moves to ``x.device``), so a
     run resumes exactly and draws the same t and noise on any device."""
@@ -129,8 +177,28 @@ def diffusion_loss(model, sched, x, h, gen, low_t=None):
     ex = remove_mean(torch.randn(B, n, 3, generator=gen).to(dev), nm)
     eh = torch.randn(B, n, h.shape[-1], generator=gen).to(dev)
     px, ph = model(mu * x + sigma * ex, mu * h + sigma * eh, t.float().to(dev) / sched.T, nm)
-    err = ((px - ex) ** 2).sum((1, 2)) + ((ph - eh) ** 2).sum((1, 2))
-    return (err / (n * (3 + h.shape[-1]))).mean()
+    denom = n * (3 + h.shape[-1])
+    err_x, err_h = ((px - ex) ** 2).sum((1, 2)), ((ph - eh) ** 2).sum((1, 2))
+    err = err_x + err_h
+    if parts is not None:
+        parts["eps_mse"] = float((err.detach() / denom).mean())
+    if not energy_weight and min_snr is None:
+        return (err / denom).mean()
+    err = err.float() / denom
+    snr = torch.from_numpy(sched.alphas2 / (1.0 - sched.alphas2))[t].float().to(dev)   # (B,)
+    if energy_weight:
+        if energy_mode not in ENERGY_MODES:
+            raise ValueError(f"energy_mode must be one of {ENERGY_MODES}, got {energy_mode!r}")
+        # x0_hat = (z_t - sigma eps_hat) / mu = x + (sigma / mu)(eps - eps_hat), without the
+        # cancellation of the first form at high noise
+        x_hat = x + (sigma / mu) * (ex - px.float())
+        e = spring_energy(x, x_hat)
+        if energy_mode == "replace":
+            err = err_h.float() / denom
+        err = err + energy_weight * snr * e
+    if min_snr is not None:
+        err = err * snr.clamp(max=float(min_snr)) / snr
+    return err.mean()
 
 
 def _atomic_torch_save(obj, path):
@@ -190,6 +258,18 @@ def build_parser():
     p.add_argument("--low-t", default=None, metavar="P,TMAX",
                    help="draw t from {0..TMAX} with probability P (else uniform on {0..T}): more "
                         "training where the final bond lengths are decided (default: uniform, EDM)")
+    p.add_argument("--energy-loss", type=float, default=0.0, metavar="W",
+                   help="weight of the spring energy loss on the predicted clean positions "
+                        "(Kaba, Sareen et al. 2025; their EGNN setting: 0.05, lr ~1.3e-4); 0 = off")
+    p.add_argument("--energy-mode", choices=ENERGY_MODES, default="replace",
+                   help="replace: the energy loss takes the place of the position eps-MSE (the "
+                        "reference code); add: both are kept")
+    p.add_argument("--min-snr", type=float, default=None, metavar="GAMMA",
+                   help="min-SNR-gamma loss weighting min(SNR, GAMMA) / SNR (e.g. 5): low-noise "
+                        "steps weigh less (default: off, EDM's uniform weight)")
+    p.add_argument("--clip-grad", type=float, default=None, metavar="NORM",
+                   help="clip the gradient norm at NORM (e.g. 1.0) instead of the adaptive clip "
+                        "(1.5 x mean + 2 x std of the last 50 norms)")
     p.add_argument("--bf16", action="store_true",
                    help="bfloat16 autocast for the forward pass (weights, optimiser and EMA stay "
                         "float32); ~1.3x faster on CPUs with AMX / AVX512-BF16")
@@ -204,6 +284,12 @@ def main(argv=None):
     ckpt_path = os.path.join(args.out, "ckpt.pt")
     stop_time = _parse_stop(args.stop_at)
     low_t = parse_low_t(args.low_t)
+    if args.energy_loss < 0 or not math.isfinite(args.energy_loss):
+        raise SystemExit(f"--energy-loss must be a finite weight >= 0, got {args.energy_loss}")
+    if args.min_snr is not None and not args.min_snr > 0:
+        raise SystemExit(f"--min-snr must be > 0 (e.g. 5), got {args.min_snr}")
+    if args.clip_grad is not None and not args.clip_grad > 0:
+        raise SystemExit(f"--clip-grad must be > 0 (e.g. 1.0), got {args.clip_grad}")
 
     sched = Schedule(args.T)
     torch.manual_seed(args.seed)  # the initial weights are part of the recipe
@@ -251,10 +337,12 @@ def main(argv=None):
 
     loss_csv = os.path.join(args.out, "loss.csv")
     new_csv = not os.path.exists(loss_csv)
+    # eps_mse: the plain eps loss, comparable across loss options (older logs lack the column)
+    log_mse = new_csv or open(loss_csv).readline().strip().endswith(",eps_mse")
     fcsv = open(loss_csv, "a", newline="")
     w = csv.writer(fcsv)
     if new_csv:
-        w.writerow(["step", "wall_s", "loss", "lr"])
+        w.writerow(["step", "wall_s", "loss", "lr", "eps_mse"])
 
     stop = {"flag": False}
 
@@ -274,6 +362,7 @@ def main(argv=None):
 
     batches = epoch_batches(buckets, args.batch_size, args.seed, epoch)
     recent = collections.deque(maxlen=args.log_every)
+    recent_mse = collections.deque(maxlen=args.log_every)
     gnorms = collections.deque(maxlen=50)
     last_ckpt = last_snap = time.time()
     t_prev = time.time()
@@ -288,12 +377,13 @@ def main(argv=None):
         x, h = P[idx_t], features(Ty[idx_t], Ch[idx_t])
         for g in opt.param_groups:
             g["lr"] = lr_at(step, args)
+        parts = {}
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16):
-            loss = diffusion_loss(model, sched, x, h, gen, low_t)
+            loss = diffusion_loss(model, sched, x, h, gen, low_t, energy_weight=args.energy_loss,
+                                  energy_mode=args.energy_mode, min_snr=args.min_snr, parts=parts)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        # adaptive clipping in EDM's spirit: 1.5 x mean + 2 x std of recent gradient norms
-        max_norm = (1.5 * np.mean(gnorms) + 2 * np.std(gnorms)) if len(gnorms) >= 10 else 1e3
+        max_norm = clip_threshold(gnorms, args.clip_grad)
         gn = float(torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm))
         gnorms.append(min(gn, max_norm))
         if math.isfinite(gn):
@@ -306,8 +396,10 @@ def main(argv=None):
         wall += now - t_prev
         t_prev = now
         recent.append(loss.item())
+        recent_mse.append(parts["eps_mse"])
         if step % args.log_every == 0:
-            w.writerow([step, f"{wall:.1f}", f"{np.mean(recent):.5f}", f"{lr_at(step, args):.2e}"])
+            row = [step, f"{wall:.1f}", f"{np.mean(recent):.5f}", f"{lr_at(step, args):.2e}"]
+            w.writerow(row + [f"{np.mean(recent_mse):.5f}"] if log_mse else row)
             fcsv.flush()
             print(f"step {step} epoch {epoch} wall {wall:.0f}s loss {np.mean(recent):.4f} gn {gn:.2f}", flush=True)
         if now - last_ckpt > 60 * args.ckpt_minutes:
