@@ -40,6 +40,7 @@ def main(argv=None):
     p.add_argument("--sampler", default="default")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast network calls")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -49,7 +50,7 @@ def main(argv=None):
     from stomax.embedded.train import features
     from stomax.evaluate import evaluate
 
-    model = load_embedded(path=a.weights)
+    model = load_embedded(path=a.weights, autocast="bf16" if a.bf16 else None)
     q = load_split("valid")
     rows = np.nonzero(q["node_mask"].astype(bool).sum(1) == a.size)[0][:a.n]
     if not len(rows):
@@ -62,6 +63,7 @@ def main(argv=None):
     sampler = stomax.sampler(a.sampler)
     full = np.ones((len(rows), n), dtype=bool)
     out = {"weights": a.weights or "packaged", "n": len(rows), "size": n, "sampler": a.sampler,
+           "bf16": a.bf16,
            "data_atom_stability": evaluate(x.numpy(), types.numpy(), full, dataset="qm9").metrics["atom_stability"],
            "from_t": {}}
     for t0 in (int(v) for v in a.from_t.split(",")):

@@ -98,6 +98,58 @@ def test_predict_eps_shape_and_e3_equivariance():
     assert torch.allclose(eps4[1, :8], eps[1, :8], atol=1e-9)
 
 
+def test_dense_path_equals_masked_reference_path():
+    """No-padding batches take the dense path: the same function and gradients as the masked
+    reference, to float64 round-off."""
+    model = _small_model(2).double()
+    net = model.net
+    gen = torch.Generator().manual_seed(4)
+    for B, N in ((4, 2), (3, 13)):
+        z = torch.randn(B, N, 9, generator=gen, dtype=torch.float64)
+        z[..., :3] -= z[..., :3].mean(1, keepdim=True)
+        t = torch.rand(B, generator=gen, dtype=torch.float64)
+        out = {}
+        for dense in (False, True):
+            net.dense_path = dense
+            net.zero_grad()
+            eps = model.predict_eps(z, t)
+            (eps ** 2).sum().backward()
+            out[dense] = (eps.detach(), [p.grad.clone() for p in net.parameters()])
+            with torch.no_grad():   # in-place activations without autograd: same numbers
+                assert torch.allclose(model.predict_eps(z, t), eps, atol=1e-12)
+        net.dense_path = True
+        assert torch.allclose(out[True][0], out[False][0], atol=1e-10)
+        for g1, g0 in zip(out[True][1], out[False][1]):
+            assert torch.allclose(g1, g0, atol=1e-8)
+    # with padding the masked path runs even when the dense one is on
+    mask = torch.ones(B, N, dtype=torch.bool)
+    mask[0, -3:] = False
+    zp = z * mask[..., None]
+    zp[..., :3] -= zp[..., :3].sum(1, keepdim=True) / mask.sum(1)[:, None, None]
+    zp = zp * mask[..., None]
+    a = model.predict_eps(zp, t, mask)
+    net.dense_path = False
+    assert torch.equal(model.predict_eps(zp, t, mask), a)
+
+
+def test_bf16_autocast_flag_on_the_model():
+    model = load_embedded()
+    assert model.autocast_dtype is None
+    gen = torch.Generator().manual_seed(0)
+    z = torch.randn(6, 15, 9, generator=gen)
+    z[..., :3] -= z[..., :3].mean(1, keepdim=True)
+    ref = model.predict_eps(z, 0.3)
+    fast = load_embedded(autocast="bf16")
+    assert fast.autocast_dtype is torch.bfloat16
+    out = fast.predict_eps(z, 0.3)
+    assert out.dtype == torch.float32 and not torch.equal(out, ref)   # it did run in bf16 ...
+    rel = float((out - ref).norm() / ref.norm())
+    assert rel < 0.05, rel                                             # ... to bf16 round-off
+    assert torch.allclose(out[..., :3].sum(1), torch.zeros(6, 3), atol=1e-4)
+    with pytest.raises(ValueError, match="autocast"):
+        load_embedded(autocast="fp16")
+
+
 def test_hooks_answer_for_embedded_model_only():
     from stomax_adapters import embedded as plugin
     model = _small_model()

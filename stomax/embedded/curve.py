@@ -28,12 +28,12 @@ FIELDS = ["step", "train_wall_s", "sampler", "n_molecules", "n_steps", "seed", "
 
 
 def run(weights, n, steps, sampler="default", seed=0, batch_size=100, threads=1, save_npz=None,
-        curve=CURVE, step=None, train_wall=None):
+        curve=CURVE, step=None, train_wall=None, autocast=None):
     torch.set_num_threads(threads)
     from stomax.embedded.loader import load_embedded
     from stomax.embedded.sample import sample
     from stomax.evaluate import evaluate
-    model = load_embedded(path=weights)
+    model = load_embedded(path=weights, autocast=autocast)
     if weights is None:
         from stomax.embedded.loader import weights_path
         weights = str(weights_path())
@@ -178,6 +178,7 @@ def main(argv=None):
     p.add_argument("--batch-size", type=int, default=100)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--save-npz", default=None)
+    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast network calls")
     p.add_argument("--curve", default=str(CURVE), help="CSV to append to ('' = none)")
     p.add_argument("--plot", default=None, metavar="PNG",
                    help="draw the curve from --curve into PNG (and print the projection); no sampling")
@@ -195,7 +196,7 @@ def main(argv=None):
         print(json.dumps(projection(read_curve(a.curve))))
         return
     row = run(a.weights, a.n, a.steps, a.sampler, a.seed, a.batch_size, a.threads, a.save_npz,
-              a.curve or None)
+              a.curve or None, autocast="bf16" if a.bf16 else None)
     print(json.dumps(row))
 
 

@@ -10,6 +10,13 @@ edge attributes are the current and the initial squared distance, the coordinate
 ``x_i += sum_j (x_i - x_j) / (|x_i - x_j| + 1) * tanh(phi_x(m_ij)) * range``, and the coordinate
 output is ``x_final - x`` projected to zero centre of mass.  Rotating / translating the input
 rotates (resp. leaves unchanged) the coordinate output; the feature output is invariant.
+
+Batches without padding (every batch the embedded trainer and sampler build) take a dense path
+with the same weights and the same function up to float round-off: the coordinate-weight and
+attention projections share one matrix product, no edge mask is multiplied in (a self loop
+has x_i - x_j = 0, and its message is subtracted from the aggregate instead), and without
+autograd the activations run in place.  ``EGNNDynamics.dense_path = False`` forces the masked
+reference path (the way to time the two against each other).
 """
 from __future__ import annotations
 
@@ -52,7 +59,10 @@ class EGNNLayer(nn.Module):
         self.coords_range = float(coords_range)
 
     def forward(self, h, x, d0, node_mask_f, edge_mask_f):
-        # h (B,N,H), x (B,N,3), d0 (B,N,N,1), node_mask_f (B,N,1), edge_mask_f (B,N,N,1)
+        # h (B,N,H), x (B,N,3), d0 (B,N,N,1), node_mask_f (B,N,1), edge_mask_f (B,N,N,1);
+        # node_mask_f None = no padding (the dense path)
+        if node_mask_f is None:
+            return self._forward_dense(h, x, d0)
         diff = x.unsqueeze(2) - x.unsqueeze(1)                      # (B,N,N,3)  x_i - x_j
         d2 = (diff * diff).sum(-1, keepdim=True)                    # (B,N,N,1)
         e = torch.cat([d2, d0], dim=-1)
@@ -66,6 +76,27 @@ class EGNNLayer(nn.Module):
         agg = (m * torch.sigmoid(self.att(m)) * edge_mask_f).sum(2)
         h = h + self.n_2(F.silu(self.n_1(torch.cat([h, agg], dim=-1))))
         return h * node_mask_f, x * node_mask_f
+
+    def _forward_dense(self, h, x, d0):
+        """The same layer for a batch without padding (all atoms real, self loops excluded)."""
+        inplace = not torch.is_grad_enabled()
+        H = h.shape[-1]
+        diff = x.unsqueeze(2) - x.unsqueeze(1)
+        d2 = (diff * diff).sum(-1, keepdim=True)
+        m = self.e_attr(torch.cat([d2, d0], dim=-1))
+        m = m + self.e_src(h).unsqueeze(2)
+        m = m + self.e_dst(h).unsqueeze(1)
+        m = F.silu(self.e_2(F.silu(m, inplace=inplace)), inplace=inplace)
+        # one product for the coordinate MLP's first layer and the attention logit
+        ca = F.linear(m, torch.cat([self.c_1.weight, self.att.weight]),
+                      torch.cat([self.c_1.bias, self.att.bias]))
+        w = torch.tanh(self.c_2(F.silu(ca[..., :H])))
+        unit = diff / (torch.sqrt(d2 + 1e-8) + 1.0)   # zero on the diagonal: no self term
+        x = x + (unit * w).sum(2) * self.coords_range
+        g = m * torch.sigmoid(ca[..., H:])
+        agg = g.sum(2) - torch.diagonal(g, dim1=1, dim2=2).transpose(1, 2)
+        h = h + self.n_2(F.silu(self.n_1(torch.cat([h, agg.to(h.dtype)], dim=-1))))
+        return h, x
 
 
 class EGNNDynamics(nn.Module):
@@ -86,8 +117,13 @@ class EGNNDynamics(nn.Module):
             [EGNNLayer(hidden, coords_range / n_layers) for _ in range(n_layers)])
         self.out = nn.Linear(hidden, in_node_nf)
 
+    #: take the dense path for batches without padding (False: always the masked reference)
+    dense_path = True
+
     def forward(self, x, h, t, node_mask):
         """x (B,N,3), h (B,N,F), t (B,) or scalar in [0,1], node_mask (B,N) bool."""
+        if self.dense_path and bool(node_mask.all()):
+            return self._forward_dense(x, h, t)
         B, N, _ = x.shape
         nm = node_mask.to(x.dtype)
         nmf = nm.unsqueeze(-1)
@@ -106,6 +142,20 @@ class EGNNDynamics(nn.Module):
         eps_h = self.out(hh) * nmf
         eps_x = remove_mean(xx - x, node_mask)
         return eps_x, eps_h
+
+    def _forward_dense(self, x, h, t):
+        B, N, _ = x.shape
+        t = torch.as_tensor(t, dtype=x.dtype, device=x.device)
+        if t.dim() == 0:
+            t = t.expand(B)
+        hh = self.embed(torch.cat([h, t.view(B, 1, 1).expand(B, N, 1)], dim=-1))
+        diff = x.unsqueeze(2) - x.unsqueeze(1)
+        d0 = (diff * diff).sum(-1, keepdim=True)
+        xx = x
+        for layer in self.layers:
+            hh, xx = layer(hh, xx, d0, None, None)
+        eps_x = xx - x
+        return eps_x - eps_x.mean(1, keepdim=True), self.out(hh)
 
 
 def count_parameters(model: nn.Module) -> int:
