@@ -3,7 +3,8 @@
     python benchmarks/embedded_train_speed.py [--configs "64,64+energy,256"] [--steps 30] \
         [--rounds 3] [--threads 1] [--bf16] [--hidden 128] [--layers 4]
 
-Each config is ``BATCH[+energy][+fp32|+bf16]``.  The configs run in interleaved rounds on the same
+Each config is ``BATCH[+energy][+fp32|+bf16][+ref]`` (``+ref``: the masked reference network
+path instead of the dense one).  The configs run in interleaved rounds on the same
 real QM9 training batches (the trainer's size-bucketed order), so a busy machine slows them alike;
 the report is the median over rounds of steps/s and molecules/s (= steps/s x batch).
 """
@@ -20,14 +21,17 @@ import torch
 
 def _parse(cfg: str, default_bf16: bool):
     parts = cfg.split("+")
-    out = dict(batch=int(parts[0]), energy=0.0, bf16=default_bf16)
+    out = dict(batch=int(parts[0]), energy=0.0, bf16=default_bf16, dense=True)
     for p in parts[1:]:
         if p == "energy":
             out["energy"] = 0.05
         elif p in ("bf16", "fp32"):
             out["bf16"] = p == "bf16"
+        elif p == "ref":
+            out["dense"] = False
         else:
-            raise SystemExit(f"config {cfg!r}: unknown part {p!r} (use BATCH[+energy][+bf16|+fp32])")
+            raise SystemExit(f"config {cfg!r}: unknown part {p!r} "
+                             "(use BATCH[+energy][+bf16|+fp32][+ref])")
     return out
 
 
@@ -63,6 +67,7 @@ def main(argv=None):
         P, Ty, Ch = buckets[n]
         it = torch.from_numpy(idx)
         x, h = P[it], features(Ty[it], Ch[it])
+        model.dense_path = cfg["dense"]
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg["bf16"]):
             loss = diffusion_loss(model, sched, x, h, gen, energy_weight=cfg["energy"])
         opt.zero_grad(set_to_none=True)
