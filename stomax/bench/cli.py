@@ -13,7 +13,9 @@ from .runner import (DEFAULT_BATCH_SIZE, DEFAULT_N_SAMPLES, DEFAULT_SAMPLERS, DE
 
 _EPILOG = """\b
 Examples:
-  stomax bench                                   # embedded model: default vs stomax vs ddim
+  stomax bench                                   # embedded model: default vs stomax vs ddim,
+                                                 # native 1000 steps (the paper's setting)
+  stomax bench --steps 50 --n-samples 100        # the few-step contrast
   stomax bench --samplers interp --param p_prime=0,0.25,0.5,0.75,1 \\
                --param p_double_prime=0,0.25,0.5,0.75 --out sweep   # Fig. 1 -> sweep/interp.png
   stomax bench --model edm:outputs/edm_qm9 --checkout ~/e3_diffusion_for_molecules \\

@@ -16,10 +16,11 @@ from .report import build_rows, header, write_reports
 from .store import BenchStoreError, Store
 from .worker import load_plugins, set_threads
 
-#: the out-of-the-box run: the embedded model, a few minutes on 2 CPU cores
+#: the out-of-the-box run is the paper's comparison: the embedded model on its native 1000-step
+#: grid, default vs StoMax vs DDIM, sized to finish in under 5 minutes on 2 CPU cores
 DEFAULT_SAMPLERS = "default,stomax,ddim"
-DEFAULT_N_SAMPLES = 100
-DEFAULT_STEPS = "50"
+DEFAULT_N_SAMPLES = 50
+DEFAULT_STEPS = "native"
 DEFAULT_BATCH_SIZE = 100
 #: the Data row scores at least this many training molecules (about a second): its sampling
 #: noise stays well below the rows' (the paper's Data row is the whole set)
