@@ -19,7 +19,7 @@ from .worker import load_plugins, set_threads
 #: the out-of-the-box run is the paper's comparison: the embedded model on its native 1000-step
 #: grid, default vs StoMax vs DDIM, sized to finish in under 5 minutes on 2 CPU cores
 DEFAULT_SAMPLERS = "default,stomax,ddim"
-DEFAULT_N_SAMPLES = 50
+DEFAULT_N_SAMPLES = 40
 DEFAULT_STEPS = "native"
 DEFAULT_BATCH_SIZE = 100
 #: the Data row scores at least this many training molecules (about a second): its sampling
