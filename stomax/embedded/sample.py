@@ -13,13 +13,15 @@
 """
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 import torch
 
-from .loader import (MAX_N_NODES, NORM_CHARGE, NORM_ONEHOT, NORM_X, EmbeddedModel,
-                     n_nodes_distribution)
+from .layout import MAX_N_NODES, NORM_CHARGE, NORM_ONEHOT, NORM_X, n_nodes_distribution
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .loader import EmbeddedModel
 
 __all__ = ["sample", "draw_num_atoms", "make_grid"]
 

@@ -37,13 +37,12 @@ import time
 import numpy as np
 import torch
 
+from .layout import ATOM_CHARGES, NORM_CHARGE, NORM_ONEHOT  # EDM normalize_factors [1, 4, 10]
 from .model import EGNNDynamics, count_parameters, remove_mean
 from .schedule import Schedule
 
 NUM_CLASSES = 5          # H C N O F
-CHARGES = np.array([1, 6, 7, 8, 9])
-NORM_ONEHOT = 4.0        # EDM normalize_factors [1, 4, 10]
-NORM_CHARGE = 10.0
+CHARGES = np.array(ATOM_CHARGES)
 
 
 def features(atom_types: torch.Tensor, charges: torch.Tensor) -> torch.Tensor:
