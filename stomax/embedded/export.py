@@ -12,7 +12,6 @@ import argparse
 import hashlib
 import json
 import pathlib
-import platform
 
 import torch
 
