@@ -42,6 +42,7 @@ from stomax.noise import PerMoleculeNoise, as_mask, draw_num_atoms
 from stomax import compat
 
 N_DIMS = 3
+_MISSING = object()
 
 
 @functools.lru_cache(maxsize=32)
@@ -223,17 +224,18 @@ class EDMAdapter(Adapter):
     def _sample_block(self, native, model, ap, indices, n_samples, n_nodes, node_mask, args, kwargs):
         """Upstream's own ``sample`` on one block of molecules (global indices ``indices``),
         with per-molecule noise for ``rng="per_molecule"``."""
-        override = None
-        if ap.rng == "per_molecule":
-            override = self._per_molecule_noise(model, PerMoleculeNoise(ap.seed, indices))
-        had_override = "sample_combined_position_feature_noise" in vars(model)
-        try:
-            if override is not None:
-                model.sample_combined_position_feature_noise = override
+        if ap.rng != "per_molecule":
             return native(model, n_samples, n_nodes, node_mask, *args, **kwargs)
-        finally:
-            if override is not None and not had_override:
-                del model.sample_combined_position_feature_noise
+        name = "sample_combined_position_feature_noise"
+        before = vars(model).get(name, _MISSING)
+        setattr(model, name, self._per_molecule_noise(model, PerMoleculeNoise(ap.seed, indices)))
+        try:
+            return native(model, n_samples, n_nodes, node_mask, *args, **kwargs)
+        finally:  # the instance as it was: its own attribute back, or none
+            if before is _MISSING:
+                delattr(model, name)
+            else:
+                setattr(model, name, before)
 
     def _build_sample(self, native, active, bucketing: bool = True):
         adapter = self

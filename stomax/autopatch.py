@@ -61,7 +61,6 @@ def activate(module_globals: dict) -> None:
         print("stomax: patch line found but no settings (.stomax-patch/state.json); "
               "running the native sampler", file=sys.stderr)
         return
-    import stomax
     from .plugins import get_adapter
 
     adapter = get_adapter(config["repo"])
@@ -69,8 +68,10 @@ def activate(module_globals: dict) -> None:
     cls = module_globals.get(adapter.patch_class)
     if cls is None:
         raise RuntimeError(f"stomax: {module_globals.get('__name__')} defines no {adapter.patch_class}")
-    _PROCESS.enter_context(stomax.use(cls, config["sampler"], **config.get("params", {}),
-                                      options=config.get("options", {})))
+    from .patching import use
+
+    _PROCESS.enter_context(use(cls, config["sampler"], **config.get("params", {}),
+                               options=config.get("options", {}), all_threads=True))
     banner = (f"stomax: {adapter.name} {adapter.patch_class} samples with {config['label']}"
               + (f" options={config['options']}" if config.get("options") else ""))
     if not os.environ.get("STOMAX_QUIET"):

@@ -122,7 +122,8 @@ class PerMoleculeNoise:
         if m is not None:
             # real atoms must come first (padding at the end), as in every upstream codebase
             first = m[..., 0]
-            expect = torch.arange(like.shape[-2]).unsqueeze(0) < torch.tensor(counts).unsqueeze(1)
+            expect = (torch.arange(like.shape[-2], device=first.device).unsqueeze(0)
+                      < torch.tensor(counts, device=first.device).unsqueeze(1))
             if not torch.equal(first.bool(), expect):
                 raise ValueError("per-molecule noise needs node masks with the real atoms first")
         rest = like.shape[-1:] if like.dim() == 3 else like.shape[2:]

@@ -25,6 +25,9 @@ from .samplers import Sampler
 _LOCK = threading.RLock()
 _MISSING = object()
 _ids = itertools.count(1)
+#: stack key of a block that holds for every thread (a patched upstream process)
+ALL_THREADS = 0
+_BUSY = threading.local()  # attributes whose stomax body this thread is running
 
 #: where the noise comes from: the global torch RNG in upstream order, or one generator per molecule
 RNG_MODES = ("global", "per_molecule")
@@ -68,20 +71,22 @@ def _native_callable(owner, attribute: str):
 
 
 def _innermost(keys: list[tuple[int, str]]) -> ActivePatch | None:
-    """The block this thread entered last among the slots ``keys``."""
+    """The block this thread (or a process-wide block) entered last among the slots ``keys``."""
     me = threading.get_ident()
     best = None
     for key in keys:
         slot = _SLOTS.get(key)
-        stack = slot.stacks.get(me) if slot is not None else None
-        if stack and (best is None or stack[-1].id > best.id):
-            best = stack[-1]
+        if slot is None:
+            continue
+        for who in (me, ALL_THREADS):
+            stack = slot.stacks.get(who)
+            if stack and (best is None or stack[-1].id > best.id):
+                best = stack[-1]
     return best
 
 
-def _install(point: PatchPoint, active: ActivePatch) -> _Slot:
+def _install(point: PatchPoint, active: ActivePatch, me: int) -> _Slot:
     key = (id(point.owner), point.attribute)
-    me = threading.get_ident()
     slot = _SLOTS.get(key)
     if slot is not None:
         slot.stacks.setdefault(me, []).append(active)
@@ -97,9 +102,16 @@ def _install(point: PatchPoint, active: ActivePatch) -> _Slot:
     body = point.build(native, lambda: _innermost(keys))
 
     def replacement(self, *args, **kwargs):
-        if _innermost(keys) is None:  # this thread entered no block: native behaviour
+        busy = _BUSY.__dict__.setdefault("attrs", set())
+        # native behaviour when this thread entered no block, and inside a stomax body of the same
+        # attribute (an instance patch whose native is the class's patch must not run twice)
+        if attr in busy or _innermost(keys) is None:
             return native(self, *args, **kwargs)
-        return body(self, *args, **kwargs)
+        busy.add(attr)
+        try:
+            return body(self, *args, **kwargs)
+        finally:
+            busy.discard(attr)
 
     replacement.__wrapped__ = native
     replacement.__name__ = getattr(body, "__name__", attr)
@@ -160,7 +172,7 @@ def check_noise(rng: str, seed) -> int:
 
 @contextlib.contextmanager
 def use(target, sampler="stomax", /, *, rng: str = "global", seed: int = 0, options: dict | None = None,
-        **params) -> Iterator[ActivePatch]:
+        all_threads: bool = False, **params) -> Iterator[ActivePatch]:
     """Inside the block, ``target``'s own sampling code runs with ``sampler``.
 
     ``target``: an upstream model instance or class, or an adapter name (``"edm"``: the class
@@ -169,7 +181,8 @@ def use(target, sampler="stomax", /, *, rng: str = "global", seed: int = 0, opti
     ``"global"`` (the global torch RNG in the upstream order: ``default`` reproduces native
     samples for the same ``torch.manual_seed``) or ``"per_molecule"`` (each molecule its own
     generator seeded from ``(seed, molecule index)``).  ``options``: adapter options, checked
-    against the adapter's list.
+    against the adapter's list.  ``all_threads``: the block holds for every thread (what a patched
+    upstream process uses for its whole life); by default only for the thread that entered it.
     """
     s = resolve_sampler(sampler, params)
     seed = check_noise(rng, seed)
@@ -179,10 +192,11 @@ def use(target, sampler="stomax", /, *, rng: str = "global", seed: int = 0, opti
         target = adapter.default_target()
     active = ActivePatch(s, adapter, options, rng, seed)
     installed: list[_Slot] = []
+    who = ALL_THREADS if all_threads else threading.get_ident()
     with _LOCK:
         try:
             for point in adapter.patch_points(target):
-                installed.append(_install(point, active))
+                installed.append(_install(point, active, who))
         except BaseException:
             for slot in reversed(installed):
                 _uninstall(slot, active)

@@ -231,6 +231,13 @@ def test_per_molecule_noise_does_not_depend_on_the_batch(fake):
         active.molecules_seen = 2
         part, _ = model.sample(2, 5, nm[:2], em[:50], None)
     assert torch.allclose(big[2:], part, atol=1e-12)
+    # an instance's own noise function is put back after a per-molecule block
+    own = model.sample_combined_position_feature_noise
+    model.sample_combined_position_feature_noise = own
+    with stomax.use(model, s, rng="per_molecule", seed=7):
+        model.sample(2, 5, nm[:2], em[:50], None)
+    assert vars(model)["sample_combined_position_feature_noise"] is own
+    del model.sample_combined_position_feature_noise
 
 
 def test_unigem_fork_diffuses_coordinates_only(fake):

@@ -272,3 +272,58 @@ def test_use_refuses_unknown_and_bad_options(fake):
     with pytest.raises(SamplerValueError, match="n_steps"):
         ADAPTER.check_options({"n_steps": "abc"})
     assert "step_method" not in vars(model)
+
+
+def test_nested_blocks_on_class_and_instance_run_the_body_once():
+    """An instance patch whose native is the class's patch must not run the class body again:
+    the innermost block alone decides (and its noise arguments with it)."""
+    from stomax.adapter import Adapter, PatchPoint
+
+    calls = []
+
+    class Toy:
+        def sample(self):
+            return "native"
+
+    class NestAdapter(Adapter):
+        name = "nest-test"
+
+        def claims(self, target):
+            cls = target if isinstance(target, type) else type(target)
+            return issubclass(cls, Toy)
+
+        def patch_points(self, target):
+            def build(native, active):
+                def sample(self):
+                    calls.append((active().sampler.label(), active().seed))
+                    return native(self)
+                return sample
+            return [PatchPoint(target, "sample", build)]
+
+    adapter = NestAdapter()
+    plugins.register(adapter, name="nest-test")
+    try:
+        m = Toy()
+        with stomax.use(Toy, "ddim", seed=1):
+            with stomax.use(m, "stomax", seed=2):
+                assert m.sample() == "native"
+            assert m.sample() == "native"
+        assert m.sample() == "native"
+    finally:
+        plugins.unregister(adapter)
+    assert calls == [("stomax", 2), ("ddim", 1)]
+    assert "sample" not in vars(m) and Toy.__dict__["sample"].__name__ == "sample"
+
+
+def test_a_process_wide_block_holds_in_every_thread(fake):
+    """What a patched upstream process enters (`stomax patch` / `stomax run`): every thread samples
+    with the configured rule, not only the one that imported the module."""
+    from stomax.patching import use
+
+    model, seen = fake(), {}
+    with use(model, "stomax", all_threads=True):
+        t = threading.Thread(target=lambda: seen.setdefault("other", model.step_method(0)[0]))
+        t.start()
+        t.join()
+        assert model.step_method(0)[0] == "stomax"
+    assert seen["other"] == "stomax" and model.step_method(0)[0] == "native"
