@@ -16,7 +16,7 @@ from .executors import EXECUTORS, check_ray_address, import_ray, run_local, run_
 from .grid import BenchConfigError, expand, parse_param, parse_samplers, parse_seeds, parse_steps
 from .plan import DEFAULT_SHARD_SIZE, BenchPlan, parse_model, plan_from_record, unique_labels
 from .plots import draw_interpolation
-from .report import build_rows, header, write_reports
+from .report import build_rows, write_reports
 from .store import BenchStoreError, Store
 from .worker import load_plugins, set_threads
 
@@ -230,7 +230,6 @@ def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = Fal
                                        protocol=protocol, reference_smiles=reference, reference_id=ref_id,
                                        run_hash=run_hash, molecules=mols)
     rows = build_rows(plan, evaluated, labels, run_hash)
-    title = header(plan, rows, protocol)
     figures = draw_interpolation(rows, store.root, title=plan.dataset.upper())
     n_data = max(plan.n_samples * len(plan.seeds), DATA_ROW_MOLECULES)
     data = training_sample_row(store, plan.dataset, n_data, protocol=protocol) if data_row else None
