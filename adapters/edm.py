@@ -22,9 +22,11 @@ same seed it reproduces native samples up to float round-off.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 import sys
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -56,6 +58,25 @@ def batch_time(t, x_t) -> torch.Tensor:
     if not isinstance(t, torch.Tensor) or t.numel() == 1:
         return torch.full((x_t.size(0), 1), float(t), dtype=x_t.dtype, device=x_t.device)
     return t.reshape(x_t.size(0), 1)
+
+
+@dataclass
+class _Run:
+    """One upstream ``sample()`` call in flight: its :class:`stomax.loop.ChainState` (the chain
+    of the real steps, validated before the first network call) and the upstream iterations
+    seen so far.  Upstream's loop visits ``s = T-1, ..., 0`` (a patch marker), so iteration
+    ``k`` is at ``s = T-1-k``: the step never reads ``s`` off the device."""
+
+    state: loop.ChainState
+    calls: int = 0
+
+
+_RUNS = threading.local()  # id(model) -> stack of _Run, for the duration of an upstream sample()
+
+
+def _current_run(model) -> _Run | None:
+    stack = getattr(_RUNS, "by_model", {}).get(id(model))
+    return stack[-1] if stack else None
 
 
 @dataclass
@@ -161,17 +182,22 @@ class EDMAdapter(Adapter):
         """``z_s`` as upstream's loop expects it, from the diffused part (EDM: itself)."""
         return x_s
 
-    def _grid_step(self, model, active, s, t):
+    def _grid_step(self, model, active, s, t, run: _Run | None = None):
         """``(s, t)`` of the real step taken at this upstream iteration, or None to pass it
         through.  Option ``n_steps``: the iteration whose ``s`` is a point of the K-step lattice
         grid steps there from the grid point above it, so the last iteration (s = 0) is a real
-        step, as upstream's own last one."""
+        step, as upstream's own last one.  Inside an upstream ``sample()`` the iteration is
+        counted (``run``); a step called on its own reads its ``s``."""
         n_steps = active.options.get("n_steps")
         T = int(model.T)
+        if run is not None:
+            j = T - 1 - run.calls
+            run.calls += 1
         if n_steps is None or int(n_steps) == T:
             return s, t
         grid = _lattice(T, int(n_steps))
-        j = int(round(float(s.reshape(-1)[0]) * T))
+        if run is None:
+            j = int(round(float(s.reshape(-1)[0]) * T))
         k = grid.get(j)
         if k is None or k == 0:
             return None
@@ -189,7 +215,8 @@ class EDMAdapter(Adapter):
             """One reverse step ``zt -> zs``: :func:`stomax.loop.step` with upstream's noise function."""
             adapter.check_step_arguments(self, kwargs)
             ap = active()
-            times = adapter._grid_step(self, ap, s, t)
+            run = _current_run(self)
+            times = adapter._grid_step(self, ap, s, t, run)
             if times is None:
                 return zt
             s, t = times
@@ -200,7 +227,8 @@ class EDMAdapter(Adapter):
                     1 if fix_noise else zt.size(0), zt.size(1), node_mask),
                 context={"node_mask": node_mask, "edge_mask": edge_mask, "context": context, **extra},
                 project=loop.masked_projection(node_mask, N_DIMS))
-            x_s, pred, _ = loop.step(chain, x, self.inflate_batch_array(t, zt), self.inflate_batch_array(s, zt))
+            x_s, pred, _ = loop.step(chain, x, self.inflate_batch_array(t, zt), self.inflate_batch_array(s, zt),
+                                     state=None if run is None else run.state)
             return adapter.joined(self, x_s, pred)
 
         return sample_p_zs_given_zt
@@ -221,9 +249,42 @@ class EDMAdapter(Adapter):
 
         return sample_combined_position_feature_noise
 
+    def _begin_run(self, model, ap) -> _Run:
+        """The chain of one upstream ``sample()`` call: its grid (T, or the ``n_steps`` lattice
+        grid) validated once, before the first network call (one host read)."""
+        T = int(model.T)
+        n_steps = ap.options.get("n_steps")
+        grid = [p / T for p in lattice_grid(T, None if n_steps is None else int(n_steps))]
+        state = loop.ChainState(grid, check_every=ap.options.get("check_every", loop.CHECK_EVERY))
+        chain = loop.Chain(model, ap.sampler, noise=None)
+        state.validated = loop.validate(chain, grid, [chain.coefficients_at(t) for t in grid])
+        return _Run(state)
+
+    @contextlib.contextmanager
+    def _running(self, model, ap):
+        """The block of one upstream ``sample()`` call: its :class:`_Run` is current (this thread)."""
+        stacks = _RUNS.__dict__.setdefault("by_model", {})
+        stack = stacks.setdefault(id(model), [])
+        run = self._begin_run(model, ap)
+        stack.append(run)
+        try:
+            yield run
+        finally:
+            stack.pop()
+            if not stack:
+                del stacks[id(model)]
+        if ap.options.get("n_steps") is not None and run.calls != int(model.T):
+            raise AdapterError(f"stomax {self.name}: upstream sample() took {run.calls} steps, not the "
+                               f"T={int(model.T)} its loop had when the patch was checked; the n_steps "
+                               "grid cannot be placed (the upstream code changed)")
+
     def _sample_block(self, native, model, ap, indices, n_samples, n_nodes, node_mask, args, kwargs):
-        """Upstream's own ``sample`` on one block of molecules (global indices ``indices``),
-        with per-molecule noise for ``rng="per_molecule"``."""
+        """Upstream's own ``sample`` on one block of molecules (global indices ``indices``) as
+        one validated chain, with per-molecule noise for ``rng="per_molecule"``."""
+        with self._running(model, ap):
+            return self._sample_native(native, model, ap, indices, n_samples, n_nodes, node_mask, args, kwargs)
+
+    def _sample_native(self, native, model, ap, indices, n_samples, n_nodes, node_mask, args, kwargs):
         if ap.rng != "per_molecule":
             return native(model, n_samples, n_nodes, node_mask, *args, **kwargs)
         name = "sample_combined_position_feature_noise"

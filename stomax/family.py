@@ -42,6 +42,13 @@ Variance rules (``var``), all multiplied by a temperature factor:
 
 Every function here takes and returns tensors (or Python floats broadcast against them) and
 does nothing else: no masks, no projections, no randomness.
+
+Checks and the device.  A check reads a value on the host, which on a GPU stalls the stream.
+Each check therefore takes ``flags``: ``None`` (the default) raises at once with its message;
+a list collects the failure condition as a 0-dim boolean tensor where the values live, read
+later in one go (:func:`stomax.loop.validate`, once per chain before the first network call);
+:data:`UNCHECKED` computes nothing (a chain whose grid was validated).  The clamps of round-off
+(``gamma`` into ``[0, sigma_s]``, ``var >= 0``) are elementwise and run in every mode.
 """
 from __future__ import annotations
 
@@ -55,6 +62,24 @@ Number = Union[float, torch.Tensor]
 
 #: relative tolerance under which ``var < 0`` or ``gamma > sigma_s`` is taken as round-off
 ROUNDOFF = 1e-5
+
+#: ``flags=UNCHECKED``: skip a check's condition entirely (the chain was validated up front)
+class _Unchecked:
+    def __repr__(self) -> str:
+        return "stomax.family.UNCHECKED"
+
+
+UNCHECKED = _Unchecked()
+
+
+def _failed(bad: torch.Tensor, flags) -> bool:
+    """``True`` when the check must raise now: eager mode (``flags is None``) and ``bad`` anywhere.
+    In collecting mode the condition is appended unread; with :data:`UNCHECKED` it is dropped."""
+    if flags is None:
+        return bool(bad.any())
+    if flags is not UNCHECKED:
+        flags.append(bad.any())
+    return False
 
 
 def _t(x: Number, like: torch.Tensor | None = None) -> torch.Tensor:
@@ -169,12 +194,13 @@ def check_unit_interval(name: str, value: float) -> None:
         raise SamplerValueError(f"{name} must lie in [0, 1], got {value!r}")
 
 
-def check_gamma(gamma: torch.Tensor, sigma_s: Number) -> torch.Tensor:
+def check_gamma(gamma: torch.Tensor, sigma_s: Number, *, flags=None) -> torch.Tensor:
     """Enforce ``0 <= gamma <= sigma_s``: clamp round-off, reject real violations."""
     sigma_s = _t(sigma_s, gamma)
-    tol = ROUNDOFF * sigma_s.abs() + 1e-12
-    bad = (gamma < -tol) | (gamma > sigma_s + tol) | torch.isnan(gamma)
-    if bool(bad.any()):
+    if flags is not UNCHECKED:
+        tol = ROUNDOFF * sigma_s.abs() + 1e-12
+        bad = (gamma < -tol) | (gamma > sigma_s + tol) | torch.isnan(gamma)
+    if flags is not UNCHECKED and _failed(bad, flags):
         g, s = torch.broadcast_tensors(gamma, sigma_s)
         i = int(torch.nonzero(bad.expand_as(g).flatten())[0])
         g, s = g.flatten()[i].item(), s.flatten()[i].item()
@@ -186,12 +212,14 @@ def check_gamma(gamma: torch.Tensor, sigma_s: Number) -> torch.Tensor:
     return torch.where(gamma > sigma_s, sigma_s, gamma.clamp(min=0.0))
 
 
-def check_variance(var: torch.Tensor, sigma_s: Number, sigma_t: Number) -> torch.Tensor:
+def check_variance(var: torch.Tensor, sigma_s: Number, sigma_t: Number, *, flags=None) -> torch.Tensor:
     """Enforce ``var >= 0``: clamp tiny negative round-off, reject real violations."""
+    if flags is UNCHECKED:
+        return torch.clamp(var, min=0.0)
     scale = torch.clamp(_t(sigma_s, var) ** 2 + _t(sigma_t, var) ** 2, min=1e-12)
-    if torch.isnan(var).any():
+    if _failed(torch.isnan(var), flags):
         raise SamplerValueError("the step variance is NaN: check the schedule values")
-    if bool((var < -ROUNDOFF * scale).any()):
+    if _failed(var < -ROUNDOFF * scale, flags):
         raise SamplerValueError(
             f"the step variance is negative ({var.min().item():.6g}): gamma exceeds what the "
             "chosen variance rule allows")
@@ -199,19 +227,21 @@ def check_variance(var: torch.Tensor, sigma_s: Number, sigma_t: Number) -> torch
 
 
 def check_schedule(mu_t: Number, sigma_t: Number, mu_s: Number, sigma_s: Number, *, t=None,
-                   s=None) -> None:
+                   s=None, flags=None) -> None:
     """One step's schedule values: finite, ``mu, sigma >= 0`` and a signal-to-noise ratio
     ``mu / sigma`` that increases from ``t`` to ``s`` (``sigma = 0`` is infinite SNR, ``mu =
     sigma = 0`` -- a BFN prior -- is zero).  Catches reversed and zero-length steps for every
     mean rule (``gamma = 0`` alone never fails the gamma check).  Equal SNR is accepted only
     when the model times ``t != s`` are given (a schedule evaluated in float32 near its end can
     round two neighbouring grid points to one value, as UniGEM's own BFN code does)."""
+    if flags is UNCHECKED:
+        return
     vals = {"mu_t": _t(mu_t), "sigma_t": _t(sigma_t), "mu_s": _t(mu_s), "sigma_s": _t(sigma_s)}
     for name, v in vals.items():
-        if not bool(torch.isfinite(v).all()):
+        if _failed(~torch.isfinite(v), flags):
             raise SamplerValueError(f"{name} is not finite ({v.flatten()[~torch.isfinite(v.flatten())][0].item()}): "
                                     "the schedule values of the step must be finite numbers")
-        if bool((v < 0).any()):
+        if _failed(v < 0, flags):
             raise SamplerValueError(f"{name} is negative ({v.min().item():.6g}): schedule values are >= 0")
 
     def snr(mu, sigma):
@@ -220,11 +250,13 @@ def check_schedule(mu_t: Number, sigma_t: Number, mu_s: Number, sigma_s: Number,
         return torch.where(sigma == 0, torch.where(mu == 0, torch.zeros_like(inf), inf), mu / safe)
 
     a, b = snr(vals["mu_t"], vals["sigma_t"]), snr(vals["mu_s"], vals["sigma_s"])
-    distinct = t is not None and s is not None and bool((_t(t) != _t(s)).all())
-    bad = ~(b >= a) if distinct else ~(b > a)
-    if bool(bad.any()):
-        a, b = torch.broadcast_tensors(a, b)
-        i = int(torch.nonzero(bad.expand_as(a).flatten())[0])
+    if t is not None and s is not None:  # equal SNR is allowed only between distinct model times
+        bad = ~(b >= a) | ((b == a) & (_t(t) == _t(s)))
+    else:
+        bad = ~(b > a)
+    if _failed(bad, flags):
+        a, b, bad = torch.broadcast_tensors(a, b, bad)
+        i = int(torch.nonzero(bad.flatten())[0])
         raise SamplerValueError(
             f"the signal-to-noise ratio mu/sigma must increase from t to s, got {a.flatten()[i].item():.6g} "
             f"-> {b.flatten()[i].item():.6g}: the step is reversed or has zero length (time grids run "
@@ -234,8 +266,15 @@ def check_schedule(mu_t: Number, sigma_t: Number, mu_s: Number, sigma_s: Number,
 # ------------------------------------------------------------------------------- the step
 
 def all_finite(x: torch.Tensor) -> bool:
-    """One cheap pass: a NaN or an infinity anywhere makes the sum non-finite."""
+    """One cheap pass: a NaN or an infinity anywhere makes the sum non-finite.  Reads the
+    device: for checks off the reverse chain (a chain accumulates
+    :func:`finite_flag` instead)."""
     return bool(torch.isfinite(x.sum())) if x.is_floating_point() else True
+
+
+def finite_flag(x: torch.Tensor) -> torch.Tensor:
+    """``all(isfinite(x))`` as a 0-dim boolean tensor on ``x``'s device, unread."""
+    return torch.isfinite(x).all()
 
 
 def _coef(x: Number, like: torch.Tensor) -> torch.Tensor:
@@ -260,7 +299,10 @@ def family_step(
 ) -> torch.Tensor:
     """The update in x0-form: ``x_s = mu_s x0_hat + gamma eps_hat + sqrt(var) z``."""
     x_s = _coef(mu_s, x0_hat) * x0_hat + _coef(gamma, x0_hat) * eps_hat
+    if noise is None:
+        return x_s
     var = _t(var, x0_hat)
-    if noise is not None and bool((var > 0).any()):
-        x_s = x_s + _coef(torch.sqrt(var), x0_hat) * noise
-    return x_s
+    if var.device.type == "cpu":  # a host value: decide here (a zero variance adds nothing, not +0)
+        return x_s + _coef(torch.sqrt(var), x0_hat) * noise if bool((var > 0).any()) else x_s
+    # a device value: decide per element on the device (no host read)
+    return torch.where(var > 0, x_s + _coef(torch.sqrt(var), x0_hat) * noise, x_s)

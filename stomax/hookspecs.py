@@ -11,7 +11,7 @@ embedded model, GeoBFN and UniGEM(BFN), and the patched per-step method of EDM /
 ``schedule(model, t)``
     *Adapters.*  ``(mu_t, sigma_t)`` of ``model``'s noise schedule at time ``t`` (floats, or
     tensors broadcastable against ``x_t``).
-``step(state, eps_hat, coeffs, noise, sampler)``
+``step(state, eps_hat, coeffs, noise, sampler, history)``
     *Sampler plugins.*  One reverse step: a :class:`stomax.samplers.StepOutput` with ``x_s`` and
     ``x0_hat``.  ``state`` is a :class:`stomax.loop.StepState`, ``coeffs`` a
     :class:`stomax.samplers.Coefficients`, ``noise`` a tensor shaped like ``x_t`` (already masked
@@ -68,6 +68,8 @@ def schedule(model, t):
 
 
 @hookspec(firstresult=True)
-def step(state, eps_hat, coeffs, noise, sampler):
+def step(state, eps_hat, coeffs, noise, sampler, history):
     """A :class:`stomax.samplers.StepOutput` (``x_s``, ``x0_hat``); ``None`` if ``sampler`` is
-    not yours."""
+    not yours.  ``history``: the chain's :class:`stomax.loop.ChainState` (``None`` for a step
+    called on its own); when ``history.validated`` the loop has checked every step's values
+    and watches finiteness, so the step need not read the device."""

@@ -14,6 +14,13 @@ step is::
 
 Adapter-specific policy enters only through the :class:`Chain` fields; the loop has no branch
 on any upstream.
+
+The device.  A chain never reads a device value on the host while it runs: :func:`sample`
+evaluates the schedule at every grid point first, validates every step of the grid at once
+(:func:`validate`: one read per chain, before the first network call) and places the
+coefficients on the state's device once; inside the chain, finiteness is a device flag
+(:class:`ChainState`) read every ``check_every`` steps and at the end.  The messages are worked
+out only when something failed.
 """
 from __future__ import annotations
 
@@ -22,14 +29,17 @@ from typing import Any, Callable, Sequence
 
 import torch
 
-from .errors import AdapterError, NonFiniteError
-from .family import all_finite
+from .errors import AdapterError, NonFiniteError, SamplerValueError
+from .family import all_finite, finite_flag
 from .noise import as_mask, remove_mean
 from .plugins import hooks
 from .samplers import Coefficients, Sampler, StepOutput
 
-__all__ = ["Prediction", "StepState", "Chain", "StepInfo", "masked_projection", "step", "sample",
-           "eps_from_x0"]
+__all__ = ["Prediction", "StepState", "Chain", "ChainState", "StepInfo", "masked_projection", "step",
+           "sample", "validate", "eps_from_x0", "CHECK_EVERY"]
+
+#: default number of steps between two reads of a chain's finiteness flag
+CHECK_EVERY = 50
 
 
 @dataclass(frozen=True)
@@ -63,6 +73,57 @@ class StepInfo:
     prediction: Prediction
     output: StepOutput
     x: torch.Tensor  # the new state (``output.x_s`` after ``chain.project``)
+
+
+class ChainState:
+    """What the loop keeps for one reverse chain (one per :func:`sample` run; for a patched
+    EDM / UniGEM, one per upstream ``sample()`` call): the grid and its schedule values on the
+    host, the step index, the number of network calls, whether the grid was validated, and the
+    finiteness flags -- 0-dim device tensors, read only by :meth:`check`.
+
+    ``check_every``: steps between two reads of the flags (a diverged chain stops early); the
+    last step is always checked.
+    """
+
+    def __init__(self, grid: Sequence | None = None, *, check_every: int = CHECK_EVERY):
+        if isinstance(check_every, bool) or not isinstance(check_every, int) or check_every < 1:
+            raise SamplerValueError(f"check_every must be a whole number of steps >= 1, got {check_every!r}")
+        self.grid = list(grid) if grid is not None else None
+        self.check_every = check_every
+        self.i = 0            # steps taken
+        self.nfe = 0          # network calls made through the loop
+        self.validated = False
+        self._ok = None       # all(isfinite) of every eps_hat and x_s so far (device bool)
+        self._eps_ok = None   # all(isfinite) of every eps_hat so far
+        self._n_ok = None     # steps taken while everything was finite (device int64)
+
+    def watch(self, eps: torch.Tensor, x_s: torch.Tensor) -> None:
+        """Fold one step's finiteness into the flags (device ops only)."""
+        eps_ok = finite_flag(eps)
+        ok = eps_ok & finite_flag(x_s)
+        if self._ok is None:
+            self._ok, self._eps_ok, self._n_ok = ok, eps_ok, ok.long()
+        else:
+            self._ok = self._ok & ok
+            self._eps_ok = self._eps_ok & eps_ok
+            self._n_ok = self._n_ok + self._ok.long()
+
+    def due(self) -> bool:
+        """Whether the flags are read after the step just taken (every ``check_every``, the last)."""
+        last = self.grid is not None and self.i >= len(self.grid) - 1
+        return last or self.i % self.check_every == 0
+
+    def check(self, x: torch.Tensor, sampler=None) -> None:
+        """Read the flags (one host read); raise :class:`NonFiniteError` naming the first step
+        that went non-finite (model time) and the molecules of ``x`` that are non-finite."""
+        if self._ok is None or bool(self._ok):
+            return
+        k = int(self._n_ok)
+        t = self.grid[k] if self.grid is not None and k < len(self.grid) else None
+        label = sampler.label() if hasattr(sampler, "label") else repr(sampler)
+        what = ("eps_hat contains a non-finite value: the network output is broken"
+                if not bool(self._eps_ok) else f"sampler {label} produced a non-finite x_s")
+        raise NonFiniteError(_diverged(f"{what} (first at step {k + 1})", t, x))
 
 
 def masked_projection(node_mask: torch.Tensor | None, n_com_dims: int = 3) -> Callable[[torch.Tensor], torch.Tensor]:
@@ -123,21 +184,60 @@ class Chain:
         return out
 
 
-def _prediction(chain: Chain, x_t: torch.Tensor, t) -> Prediction:
+def _prediction(chain: Chain, x_t: torch.Tensor, t, state: ChainState | None = None) -> Prediction:
     out = hooks().predict_eps(model=chain.model, x_t=x_t, t=t, context=chain.context)
     if out is None:
         raise AdapterError(f"no adapter answers predict_eps() for {type(chain.model).__name__}; "
                            "`stomax adapters` lists the loaded ones")
+    if state is not None:
+        state.nfe += 1
     return out if isinstance(out, Prediction) else Prediction(eps=out)
 
 
+def _on(c: tuple, like: torch.Tensor) -> tuple:
+    """Schedule values placed for arithmetic with ``like``: host tensors with dimensions go to
+    ``like``'s device (0-dim tensors and floats mix with any device as they are)."""
+    return tuple(v.to(like.device, non_blocking=True)
+                 if isinstance(v, torch.Tensor) and v.dim() and v.device != like.device else v for v in c)
+
+
+def validate(chain: Chain, grid: Sequence, at: Sequence[tuple], first_sampler=None) -> bool:
+    """Check every step of ``grid`` (schedule values ``at``, one ``(mu, sigma)`` per point) for
+    ``chain.sampler`` -- finite, non-negative values, an SNR that increases, a legal gamma and
+    variance -- with one host read per device; on a failure the step's own check raises with its
+    message.  Returns ``False`` (nothing checked) for a sampler without ``validate`` (a plugin
+    sampler checks its own steps).  ``first_sampler``: the sampler of the first step if the
+    chain's ``first_step`` policy changed it."""
+    samplers = [first_sampler or chain.sampler] + [chain.sampler] * (len(grid) - 2)
+    if not all(hasattr(smp, "validate") for smp in samplers):
+        return False
+    flags: list = []
+    for smp, t, s, c_t, c_s in zip(samplers, grid[:-1], grid[1:], at[:-1], at[1:]):
+        smp.validate(*c_t, *c_s, t=t, s=s, flags=flags)
+    by_device: dict = {}
+    for f in flags:
+        by_device.setdefault(f.device, []).append(f)
+    if any(bool(torch.stack(fs).any()) for fs in by_device.values()):
+        for smp, t, s, c_t, c_s in zip(samplers, grid[:-1], grid[1:], at[:-1], at[1:]):
+            smp.validate(*c_t, *c_s, t=t, s=s)  # raises the step's own message
+        raise SamplerValueError("the schedule of this chain failed a check that no single step reproduces")
+    return True
+
+
 def step(chain: Chain, x_t: torch.Tensor, t, s, *, at_t: tuple | None = None, at_s: tuple | None = None,
-         sampler: Sampler | None = None) -> tuple[torch.Tensor, Prediction, StepOutput]:
+         sampler: Sampler | None = None, state: ChainState | None = None,
+         host: tuple | None = None) -> tuple[torch.Tensor, Prediction, StepOutput]:
     """One reverse step ``t -> s``; returns ``(x_s, prediction, step output)``.  ``at_t`` /
-    ``at_s``: the schedule values if already known (the loop reuses ``s`` as the next ``t``)."""
+    ``at_s``: the schedule values if already known (the loop reuses ``s`` as the next ``t``).
+
+    ``state``: the chain's :class:`ChainState`.  With a validated state nothing here reads the
+    device (finiteness goes into the state's flags, read when :meth:`ChainState.due`); without
+    one, the step checks its values and finiteness at once (a single step called on its own).
+    ``host``: the step's :class:`Coefficients` on the host, for ``chain.shape_noise`` (default:
+    the ones used)."""
     if chain.before_step is not None:
         x_t = chain.before_step(x_t)
-    pred = _prediction(chain, x_t, t)
+    pred = _prediction(chain, x_t, t, state)
     mu_t, sigma_t = chain.coefficients_at(t) if at_t is None else at_t
     mu_s, sigma_s = chain.coefficients_at(s) if at_s is None else at_s
     coeffs = Coefficients(mu_t, sigma_t, mu_s, sigma_s)
@@ -145,43 +245,66 @@ def step(chain: Chain, x_t: torch.Tensor, t, s, *, at_t: tuple | None = None, at
     eps = pred.eps if pred.eps is not None else eps_from_x0(x_t, pred.x0, mu_t, sigma_t)
     z = chain.noise(x_t)
     if chain.shape_noise is not None:
-        z = chain.shape_noise(z, pred.x0, coeffs, sampler)
+        z = chain.shape_noise(z, pred.x0, host or coeffs, sampler)
     try:
         out = hooks().step(state=StepState(x_t, pred.x0, t, s), eps_hat=eps, coeffs=coeffs, noise=z,
-                           sampler=sampler)
+                           sampler=sampler, history=state)
     except NonFiniteError as exc:
         raise NonFiniteError(_diverged(str(exc), t, eps if not all_finite(eps) else x_t)) from None
     if out is None:
         raise AdapterError(f"no sampler plugin implements a step for {sampler!r}")
     x_s = chain.project(out.x_s) if chain.project is not None else out.x_s
-    if not all_finite(x_s):
-        raise NonFiniteError(_diverged(f"sampler {sampler.label()} produced a non-finite x_s", t, x_s))
+    if state is None or not state.validated:
+        if not all_finite(x_s):
+            raise NonFiniteError(_diverged(f"sampler {sampler.label()} produced a non-finite x_s", t, x_s))
+        if state is not None:
+            state.i += 1
+        return x_s, pred, out
+    state.watch(eps, x_s)
+    state.i += 1
+    if state.due():
+        state.check(x_s, sampler)
     return x_s, pred, out
 
 
 def _diverged(what: str, t, x: torch.Tensor) -> str:
     """One message for a chain that went non-finite: where (model time), which molecules (rows
     of the batch), and how to tell a broken model from a sampler problem."""
-    tt = float(t.reshape(-1)[0]) if isinstance(t, torch.Tensor) else float(t)
+    where = ""
+    if t is not None:
+        tt = float(t.reshape(-1)[0]) if isinstance(t, torch.Tensor) else float(t)
+        where = f" at model time t={tt:.4g}"
     rows = ""
     if x.dim() >= 3:
         bad = torch.nonzero((~torch.isfinite(x)).flatten(1).any(1)).flatten().tolist()
         rows = f"; molecules {bad[:10]}{' ...' if len(bad) > 10 else ''} of this batch of {x.shape[0]}"
-    return (f"{what} at model time t={tt:.4g}{rows}. If sampler 'default' (the native rule) diverges "
+    return (f"{what}{where}{rows}. If sampler 'default' (the native rule) diverges "
             "too, the model itself does: untrained or broken weights (a random network does this)")
 
 
 def sample(chain: Chain, x: torch.Tensor, grid: Sequence, *,
-           callback: Callable[[StepInfo], None] | None = None) -> torch.Tensor:
+           callback: Callable[[StepInfo], None] | None = None,
+           state: ChainState | None = None) -> torch.Tensor:
     """Run ``chain`` over ``grid`` (model times, most noisy first) from ``x``; returns the
-    sample at the last grid point (the model's own final decode is the caller's)."""
-    at_s = chain.coefficients_at(grid[0])
+    sample at the last grid point (the model's own final decode is the caller's).
+
+    The schedule is evaluated at every grid point, the grid validated and the values placed on
+    ``x``'s device before the first network call; no step reads the device (see
+    :class:`ChainState`, whose ``nfe`` counts the network calls; pass ``state`` to read it)."""
+    grid = list(grid)
+    state = ChainState(grid) if state is None else state
+    state.grid = grid
+    host = [chain.coefficients_at(t) for t in grid]
+    first = None
+    if chain.first_step is not None and len(grid) > 1:
+        first = chain.first_step(chain.sampler, Coefficients(*host[0], *host[1]))
+    state.validated = validate(chain, grid, host, first)
+    at = [_on(c, x) for c in host]
     for i, (t, s) in enumerate(zip(grid[:-1], grid[1:])):
-        at_t, at_s = at_s, chain.coefficients_at(s)
-        sampler = chain.sampler
-        if i == 0 and chain.first_step is not None:
-            sampler = chain.first_step(sampler, Coefficients(*at_t, *at_s))
-        x, pred, out = step(chain, x, t, s, at_t=at_t, at_s=at_s, sampler=sampler)
+        sampler = first if i == 0 and first is not None else chain.sampler
+        x, pred, out = step(chain, x, t, s, at_t=at[i], at_s=at[i + 1], sampler=sampler, state=state,
+                            host=Coefficients(*host[i], *host[i + 1]))
         if callback is not None:
             callback(StepInfo(i, t, s, pred, out, x))
+    state.check(x, chain.sampler)
     return x

@@ -63,6 +63,17 @@ def draw_num_atoms(sizes: Sequence[int], probs: Sequence[float], run_seed: int,
     return out
 
 
+def to_device(x: torch.Tensor, device: torch.device) -> torch.Tensor:
+    """A host tensor on ``device`` without stalling the device's stream: CUDA gets a
+    non-blocking copy out of pinned memory (a copy from pageable memory waits for the stream)."""
+    device = torch.device(device)
+    if device.type == "cpu":
+        return x
+    if device.type == "cuda":
+        return x.pin_memory().to(device, non_blocking=True)
+    return x.to(device)
+
+
 class GlobalNoise:
     """Standard normal noise from the global torch RNG, masked and CoM-projected."""
 
@@ -96,7 +107,7 @@ class FlatNoise:
         for g, rows in zip(self.generators, self.rows):
             if len(rows):
                 out[rows] = torch.randn((len(rows), *like.shape[1:]), generator=g, dtype=like.dtype)
-        return out.to(like.device)
+        return to_device(out, like.device)
 
 
 class PerMoleculeNoise:
@@ -110,26 +121,32 @@ class PerMoleculeNoise:
             g = torch.Generator(device="cpu")
             g.manual_seed(molecule_seed(self.run_seed, i))
             self.generators.append(g)
+        self._mask, self._counts = None, None  # the last node mask seen and its atom counts
+
+    def counts(self, node_mask, like: torch.Tensor) -> list[int]:
+        """Real atoms per molecule of ``node_mask``, read once per mask (a chain passes the same
+        mask every step, so the device is read once per chain, not per step)."""
+        if node_mask is None:
+            return [like.shape[-2]] * like.shape[0]
+        if node_mask is not self._mask:
+            first = as_mask(node_mask, like)[..., 0].cpu()
+            counts = first.sum(dim=-1).round().to(torch.long)
+            # real atoms must come first (padding at the end), as in every upstream codebase
+            if not torch.equal(first.bool(), torch.arange(like.shape[-2]).unsqueeze(0) < counts.unsqueeze(1)):
+                raise ValueError("per-molecule noise needs node masks with the real atoms first")
+            self._mask, self._counts = node_mask, counts.tolist()
+        return self._counts
 
     def __call__(self, like: torch.Tensor, node_mask=None, n_com_dims: int = 3) -> torch.Tensor:
         if like.shape[0] != len(self.generators):
             raise ValueError(f"noise for {like.shape[0]} molecules requested, "
                              f"but this source holds {len(self.generators)}")
         out = torch.zeros(like.shape, dtype=like.dtype)
-        m = as_mask(node_mask, like)
-        counts = ([like.shape[-2]] * like.shape[0] if m is None
-                  else m[..., 0].sum(dim=-1).round().to(torch.long).tolist())
-        if m is not None:
-            # real atoms must come first (padding at the end), as in every upstream codebase
-            first = m[..., 0]
-            expect = (torch.arange(like.shape[-2], device=first.device).unsqueeze(0)
-                      < torch.tensor(counts, device=first.device).unsqueeze(1))
-            if not torch.equal(first.bool(), expect):
-                raise ValueError("per-molecule noise needs node masks with the real atoms first")
+        counts = self.counts(node_mask, like)
         rest = like.shape[-1:] if like.dim() == 3 else like.shape[2:]
         for b, (g, n) in enumerate(zip(self.generators, counts)):
             if n:
                 z = torch.randn((n, *rest), generator=g, dtype=like.dtype)
                 # project per molecule: bit-identical whatever the padding
                 out[b, :n] = remove_mean(z, None, n_com_dims) if n_com_dims else z
-        return out.to(like.device)
+        return to_device(out, like.device)

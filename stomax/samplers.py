@@ -102,20 +102,28 @@ class Sampler:
         return self.name == "default"
 
     # ------------------------------------------------------------------ coefficients
-    def gamma(self, mu_t, sigma_t, mu_s, sigma_s) -> torch.Tensor:
+    def gamma(self, mu_t, sigma_t, mu_s, sigma_s, *, flags=None) -> torch.Tensor:
+        """Checked mean coefficient (``flags``: see :mod:`stomax.family`, "Checks and the device")."""
         g = self._gamma_rule(mu_t, sigma_t, mu_s, sigma_s)
-        return family.check_gamma(g, sigma_s)
+        return family.check_gamma(g, sigma_s, flags=flags)
 
-    def variance(self, mu_t, sigma_t, mu_s, sigma_s, gamma, *, t=None, s=None) -> torch.Tensor:
+    def variance(self, mu_t, sigma_t, mu_s, sigma_s, gamma, *, t=None, s=None, flags=None) -> torch.Tensor:
         """Checked step variance (``t``, ``s``: the model times, needed by ``unigem_accurate``)."""
         raw = self._var_rule(sigma_t, sigma_s, gamma, mu_t=mu_t, mu_s=mu_s, t=t, s=s)
-        v = family.check_variance(raw, sigma_s, sigma_t)
+        v = family.check_variance(raw, sigma_s, sigma_t, flags=flags)
         return v * self.temperature if self.temperature != 1.0 else v
 
-    def coefficients(self, mu_t, sigma_t, mu_s, sigma_s, *, t=None, s=None) -> tuple[torch.Tensor, torch.Tensor]:
+    def coefficients(self, mu_t, sigma_t, mu_s, sigma_s, *, t=None, s=None,
+                     flags=None) -> tuple[torch.Tensor, torch.Tensor]:
         """``(gamma, var)`` of one step, checked (``t``, ``s``: only for time-aware variance rules)."""
-        g = self.gamma(mu_t, sigma_t, mu_s, sigma_s)
-        return g, self.variance(mu_t, sigma_t, mu_s, sigma_s, g, t=t, s=s)
+        g = self.gamma(mu_t, sigma_t, mu_s, sigma_s, flags=flags)
+        return g, self.variance(mu_t, sigma_t, mu_s, sigma_s, g, t=t, s=s, flags=flags)
+
+    def validate(self, mu_t, sigma_t, mu_s, sigma_s, *, t=None, s=None, flags=None) -> None:
+        """The value checks of one step (schedule, gamma, variance) without stepping: what the
+        loop runs once per chain for every step of the grid (``flags``: collect, don't read)."""
+        family.check_schedule(mu_t, sigma_t, mu_s, sigma_s, t=t, s=s, flags=flags)
+        self.coefficients(mu_t, sigma_t, mu_s, sigma_s, t=t, s=s, flags=flags)
 
     # ------------------------------------------------------------------------- step
     def step(self, x_t, eps_hat, mu_t, sigma_t, mu_s, sigma_s, noise=None, *, x0_hat=None, t=None, s=None):
@@ -132,8 +140,12 @@ class Sampler:
                                 x0_hat=x0_hat, t=t, s=s).x_s
 
     def step_output(self, x_t, eps_hat, mu_t, sigma_t, mu_s, sigma_s, noise=None, *, x0_hat=None,
-                    t=None, s=None) -> StepOutput:
-        """:meth:`step` returning the typed :class:`StepOutput` (``x_s``, ``x0_hat``)."""
+                    t=None, s=None, validate: bool = True) -> StepOutput:
+        """:meth:`step` returning the typed :class:`StepOutput` (``x_s``, ``x0_hat``).
+
+        ``validate=False``: the caller has validated this step's values already and watches
+        finiteness itself (:mod:`stomax.loop` does both once per chain), so nothing here reads
+        the device; types and shapes are still checked (they need no values)."""
         for name, v in (("x_t", x_t), ("eps_hat", eps_hat), ("noise", noise), ("x0_hat", x0_hat)):
             if v is not None and not isinstance(v, torch.Tensor):
                 raise SamplerValueError(f"{name} must be a torch tensor, got {type(v).__name__}"
@@ -146,6 +158,24 @@ class Sampler:
                                         "they must match exactly (no broadcasting of samples or noise)")
         mu_t, sigma_t, mu_s, sigma_s = (_tensor_arg(n, v) for n, v in
                                         (("mu_t", mu_t), ("sigma_t", sigma_t), ("mu_s", mu_s), ("sigma_s", sigma_s)))
+        for name, v in (("mu_t", mu_t), ("sigma_t", sigma_t), ("mu_s", mu_s), ("sigma_s", sigma_s)):
+            if isinstance(v, torch.Tensor) and v.dim():
+                try:
+                    shape = torch.broadcast_shapes(v.shape, x_t.shape)
+                except RuntimeError:
+                    shape = None
+                if shape != x_t.shape:
+                    raise SamplerValueError(
+                        f"{name} has shape {tuple(v.shape)}, which does not broadcast against x_t's "
+                        f"{tuple(x_t.shape)}: pass a number, a 0-dim tensor, or one value per molecule "
+                        f"shaped ({x_t.shape[0]}, 1, 1)" if x_t.dim() == 3 else
+                        f"{name} has shape {tuple(v.shape)}, which does not broadcast against x_t's "
+                        f"{tuple(x_t.shape)}")
+        if not validate:
+            gamma, var = self.coefficients(mu_t, sigma_t, mu_s, sigma_s, t=t, s=s, flags=family.UNCHECKED)
+            if x0_hat is None:
+                x0_hat = family.x0_from_eps(x_t, eps_hat, mu_t, sigma_t)
+            return StepOutput(family.family_step(x0_hat, eps_hat, mu_s, gamma, var, noise), x0_hat)
         for name, v in (("x_t", x_t), ("eps_hat", eps_hat), ("noise", noise), ("x0_hat", x0_hat)):
             if v is not None and not family.all_finite(v):
                 bad = v[~torch.isfinite(v)]
@@ -241,10 +271,14 @@ class ChannelSplit:
             at += w
 
     def step_output(self, x_t, eps_hat, mu_t, sigma_t, mu_s, sigma_s, noise=None, *, x0_hat=None,
-                    t=None, s=None) -> StepOutput:
-        outs = [smp.step_output(*args[:7], x0_hat=args[7], t=t, s=s) for smp, args in
+                    t=None, s=None, validate: bool = True) -> StepOutput:
+        outs = [smp.step_output(*args[:7], x0_hat=args[7], t=t, s=s, validate=validate) for smp, args in
                 self._slices(x_t, eps_hat, mu_t, sigma_t, mu_s, sigma_s, noise, x0_hat)]
         return StepOutput(torch.cat([o.x_s for o in outs], -1), torch.cat([o.x0_hat for o in outs], -1))
+
+    def validate(self, mu_t, sigma_t, mu_s, sigma_s, *, t=None, s=None, flags=None) -> None:
+        for smp, (a, b, c, d) in self._slices(mu_t, sigma_t, mu_s, sigma_s):
+            smp.validate(a, b, c, d, t=t, s=s, flags=flags)
 
     def __repr__(self) -> str:
         return f"<stomax.ChannelSplit {self.label()}>"
@@ -329,10 +363,11 @@ def stomax_samplers():
 
 
 @hookimpl(trylast=True)
-def step(state, eps_hat, coeffs, noise, sampler):
+def step(state, eps_hat, coeffs, noise, sampler, history):
     """Built-in update: any :class:`Sampler` (or :class:`ChannelSplit` of them) steps with its
-    own family formula."""
+    own family formula (unchecked, without a host read, in a validated chain)."""
     if not isinstance(sampler, (Sampler, ChannelSplit)):
         return None
     return sampler.step_output(state.x_t, eps_hat, coeffs.mu_t, coeffs.sigma_t, coeffs.mu_s,
-                               coeffs.sigma_s, noise, x0_hat=state.x0_hat, t=state.t, s=state.s)
+                               coeffs.sigma_s, noise, x0_hat=state.x0_hat, t=state.t, s=state.s,
+                               validate=not (history is not None and history.validated))

@@ -36,6 +36,11 @@ class EmbeddedModel(nn.Module):
         self.info = dict(info or {})
 
     @property
+    def device(self) -> torch.device:
+        """Where the network's weights live (sampling builds its state there)."""
+        return next(self.net.parameters()).device
+
+    @property
     def n_features(self) -> int:
         return self.num_classes + int(self.include_charges)
 
@@ -44,11 +49,12 @@ class EmbeddedModel(nn.Module):
         return self.n_dims + self.n_features
 
     def predict_eps(self, x_t: torch.Tensor, t, node_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """eps_hat for the state ``x_t`` (B, N, 9) at time ``t`` in [0, 1] (float or (B,))."""
+        """eps_hat for the state ``x_t`` (B, N, 9) at time ``t`` in [0, 1] (float or (B,)).
+        ``node_mask`` (B, N) or (B, N, 1); ``None``: every atom is real (no padding), which takes
+        the network's dense path without reading the mask."""
         B, N, _ = x_t.shape
-        if node_mask is None:
-            node_mask = torch.ones(B, N, dtype=torch.bool, device=x_t.device)
-        node_mask = node_mask.reshape(B, N).bool()
+        if node_mask is not None:
+            node_mask = node_mask.reshape(B, N).bool()
         dt = self.autocast_dtype
         with torch.autocast(x_t.device.type, dtype=dt or torch.bfloat16, enabled=dt is not None):
             ex, eh = self.net(x_t[..., :3], x_t[..., 3:], t, node_mask)

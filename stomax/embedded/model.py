@@ -121,7 +121,10 @@ class EGNNDynamics(nn.Module):
     dense_path = True
 
     def forward(self, x, h, t, node_mask):
-        """x (B,N,3), h (B,N,F), t (B,) or scalar in [0,1], node_mask (B,N) bool."""
+        """x (B,N,3), h (B,N,F), t (B,) or scalar in [0,1], node_mask (B,N) bool or None (no
+        padding: the dense path, with no read of the mask; a given mask is read once to choose)."""
+        if node_mask is None:
+            return self._forward_dense(x, h, t)
         if self.dense_path and bool(node_mask.all()):
             return self._forward_dense(x, h, t)
         B, N, _ = x.shape

@@ -13,10 +13,13 @@
 """
 from __future__ import annotations
 
+import numbers
 from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 import torch
+
+from stomax.errors import SamplerValueError
 
 from .layout import MAX_N_NODES, NORM_CHARGE, NORM_ONEHOT, NORM_X, n_nodes_distribution
 
@@ -62,36 +65,41 @@ def _as_sampler(sampler):
 
 @torch.no_grad()
 def _sample_batch(model: EmbeddedModel, n: int, indices, grid, sampler, seed, progress=None,
-                  start=None):
+                  start=None, state=None):
     """One same-size batch over ``grid`` (integer timesteps) through :func:`stomax.loop.sample`,
-    then the t = 0 decode.  ``start(noise)`` maps the first per-molecule noise draw to the
-    starting state (default: the noise itself, the prior at t = T; a partial chain passes
-    ``lambda e: mu_t0 z0 + sigma_t0 e``)."""
+    then the t = 0 decode, on the model's device; the results come to the host once, at the end.
+    ``start(noise)`` maps the first per-molecule noise draw to the starting state (default: the
+    noise itself, the prior at t = T; a partial chain passes ``lambda e: mu_t0 z0 + sigma_t0 e``).
+    ``state``: the :class:`stomax.loop.ChainState` to run with (its ``nfe`` counts the decode)."""
     from stomax import loop
     from stomax.noise import PerMoleculeNoise, remove_mean
 
-    B = len(indices)
+    B, device = len(indices), model.device
     noise = PerMoleculeNoise(seed, indices)
-    mask = torch.ones(B, n, dtype=torch.bool)
-    like = torch.empty(B, n, model.state_dim)
+    mask = torch.ones(B, n, dtype=torch.bool, device=device)
+    like = torch.empty(B, n, model.state_dim, device=device)
     T = model.schedule.T
+    # the network sees no mask: a same-size batch has no padding (its dense path, no mask read)
     chain = loop.Chain(model, sampler, noise=lambda _like: noise(like, mask, 3),
-                       context={"node_mask": mask}, project=loop.masked_projection(mask, 3))
+                       context={"node_mask": None}, project=loop.masked_projection(mask, 3))
     z = noise(like, mask, 3)
     if start is not None:
         z = start(z)
-    z = loop.sample(chain, z, [t / T for t in grid],
+    state = loop.ChainState() if state is None else state
+    z = loop.sample(chain, z, [t / T for t in grid], state=state,
                     callback=None if progress is None else (lambda info: progress(0)))
     # t = 0 decode (EDM sample_p_xh_given_z0)
     mu0, sigma0 = (float(v) for v in model.schedule.at(0, torch.float64))
-    eps = model.predict_eps(z, 0.0, mask)
+    eps = model.predict_eps(z, 0.0, None)
+    state.nfe += 1
     x0 = (z - sigma0 * eps) / mu0
     xh = x0 + (sigma0 / mu0) * noise(like, mask, 3)
     pos = remove_mean(xh[..., :3], mask) * NORM_X
     onehot = z[..., 3:3 + model.num_classes] * NORM_ONEHOT
     types = onehot.argmax(-1)
     charges = torch.round(z[..., -1] * NORM_CHARGE).long()
-    return pos.numpy().astype(np.float32), types.numpy().astype(np.int64), charges.numpy()
+    return (pos.cpu().numpy().astype(np.float32), types.cpu().numpy().astype(np.int64),
+            charges.cpu().numpy())
 
 
 def sample(model: EmbeddedModel, n_samples: int, sampler="default", *, n_steps: int | None = None,
@@ -108,6 +116,10 @@ def sample(model: EmbeddedModel, n_samples: int, sampler="default", *, n_steps: 
     channel), ``num_atoms`` (M,).  ``progress(k)`` is called with the number of molecules done.
     """
     sampler = _as_sampler(sampler)
+    if n_steps is not None and (isinstance(n_steps, bool) or not isinstance(n_steps, numbers.Integral)
+                                or n_steps < 1):
+        raise SamplerValueError(f"n_steps must be a whole number of steps >= 1 (or None for the "
+                                f"native {model.T}), got {n_steps!r}")
     grid = make_grid(model.T, n_steps, grid)
     indices = np.arange(first_index, first_index + n_samples, dtype=np.int64)
     if num_atoms is None:
