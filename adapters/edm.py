@@ -386,7 +386,7 @@ class EDMAdapter(Adapter):
         fn = weights.name if weights is not None else (
             "generative_model_ema.npy" if getattr(args, "ema_decay", 0) > 0 else "generative_model.npy")
         module.load_state_dict(torch.load(model_path / fn, map_location=args.device))
-        module.to(args.device)
+        compat.place(module, args.device)
         module.eval()
         from stomax._io import sha256_file
 

@@ -79,9 +79,8 @@ def geobfn_forward(model, active, n_nodes, edge_index, sample_steps=None, edge_a
     grid = bfn.bfn_grid(options, model.sample_steps if sample_steps is None else sample_steps,
                         (bfn.as_float(model.sigma1_coord), bfn.as_float(model.sigma1_charges)))
 
-    def project(x):
-        return model.zero_center_of_mass(x, segment_ids)
-
+    n_mol = int(segment_ids.max()) + 1 if n_nodes else 0  # once per chain (the one read of the ids)
+    project = bfn.segment_projection(model, segment_ids, n_mol)
     clamp = options.get("clamp_sender", sampler.native)
     chain = loop.Chain(
         model, sampler,
@@ -101,8 +100,9 @@ def geobfn_forward(model, active, n_nodes, edge_index, sample_steps=None, edge_a
         edge_index=edge_index, edge_attr=edge_attr, segment_ids=segment_ids)
     theta_traj.append((mu_pos_final, _charge_x0(model, k_hat_final)))
     bfn.warn_if_collapsed(mu_pos, sampler)
-    active.molecules_seen += int(segment_ids.max().item()) + 1 if n_nodes else 0
+    active.molecules_seen += n_mol
     return theta_traj
+
 
 
 # ------------------------------------------------------------------ importing upstream
@@ -256,6 +256,7 @@ class GeoBFNAdapter(Adapter):
             charge_clamp=bool(dyn.get("charge_clamp", True)), t_min=float(dyn.get("t_min", 1e-4)))
         module.load_state_dict(state)
         module.eval()
+        compat.place(module, compat.cuda_to_cpu(device))
         describe = {"checkpoint": str(ckpt_path), "checkpoint_sha256": sha256_file(ckpt_path),
                     "upstream_commit": compat.git_commit(checkout), "dataset": ds.get("name", "qm9"),
                     "atom_decoder": list(ds.get("atom_decoder", QM9_DECODER)),

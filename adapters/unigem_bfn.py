@@ -41,10 +41,17 @@ OPTIONS = {**bfn.BFN_OPTIONS,
                           "(the authors' --optimal_sampling 1 conventions); default: the method patched"}
 
 
-def _unflat(mask_b: torch.Tensor, flat: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+def _unflat(rows: torch.Tensor, flat: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """The flat state of the real atoms (``rows``: their indices in the padded ``B * N``) back
+    in the padded layout of ``like``, zeros elsewhere."""
     out = torch.zeros_like(like)
-    out[mask_b] = flat
+    out.view(-1, out.shape[-1]).index_copy_(0, rows, flat)
     return out
+
+
+def _flat(rows: torch.Tensor, padded: torch.Tensor) -> torch.Tensor:
+    """The real atoms of a padded ``(B, N, D)`` tensor, in row order (``padded[mask]``)."""
+    return padded.reshape(-1, padded.shape[-1]).index_select(0, rows)
 
 
 def _charge_x0(model, k_hat):
@@ -64,21 +71,22 @@ def _t_net(model, t, n_samples, device):
         (1 - torch.pow(model.sigma1_charges, 2 * t_net)).unsqueeze(-1)
 
 
-def _call_net(model, t, mu_pos_t, mu_charge_t, node_mask, edge_mask, context, g_coord, g_charge):
-    """``bfn_pred``: (coord_pred flat, atom-type probabilities or None, k_hat or None)."""
+def _call_net(model, t, mu_pos_t, mu_charge_t, node_mask, edge_mask, context, g_coord, g_charge, rows):
+    """``bfn_pred``: (coord_pred flat, atom-type probabilities or None, k_hat or None);
+    ``rows``: the real atoms' indices in the padded ``B * N`` (see :func:`_flat`)."""
     out = model.bfn_pred(t, mu_pos_t, mu_charge_t, node_mask, edge_mask, context, g_coord, g_charge)
     if model.atom_type_pred:
         n_samples, n_nodes = mu_pos_t.shape[:2]
-        h = out[1].view(n_samples, n_nodes, -1)[node_mask.squeeze(2).to(torch.bool)]
+        h = _flat(rows, out[1].reshape(n_samples, n_nodes, -1))
         return out[0], torch.softmax(h[:, :model.atom_types], dim=1), None
     return out[0], None, out[1]
 
 
 def _padded(x_flat, context):
     """The flat chain state as upstream's padded ``(mu_pos_t, mu_charge_t)``."""
-    mask_b, like = context["mask_b"], context["like"]
-    pos = _unflat(mask_b, x_flat[:, :3], like[..., :3])
-    charge = _unflat(mask_b, x_flat[:, 3:], like[..., 3:]) if x_flat.shape[1] > 3 else context["mu_charge"]
+    rows, like = context["rows"], context["like"]
+    pos = _unflat(rows, x_flat[:, :3], like[..., :3])
+    charge = _unflat(rows, x_flat[:, 3:], like[..., 3:]) if x_flat.shape[1] > 3 else context["mu_charge"]
     return pos, charge
 
 
@@ -86,21 +94,28 @@ def predict(model, x_t, t, context):
     """The ``predict_eps`` hook for UniGEM BFN models: ``x_t`` is the flat state of the real
     atoms (coordinates, plus the charge without the head); returns the x0 prediction (and the
     head's atom-type probabilities as ``aux``).  ``context``: ``node_mask``, ``edge_mask``,
-    ``context``, ``mask_b``, ``like`` (the padded layout) and ``mu_charge`` (with the head)."""
+    ``context``, ``rows`` (the real atoms in the padded B * N), ``like`` (the padded layout) and ``mu_charge`` (with the head)."""
     node_mask = context["node_mask"]
     t_net, g_coord, g_charge = _t_net(model, t, node_mask.shape[0], node_mask.device)
     mu_pos, mu_charge = _padded(x_t, context)
     coord_pred, types_pred, k_hat = _call_net(model, t_net, mu_pos, mu_charge, node_mask,
-                                              context["edge_mask"], context.get("context"), g_coord, g_charge)
+                                              context["edge_mask"], context.get("context"), g_coord, g_charge,
+                                              context["rows"])
     x0 = coord_pred if types_pred is not None else torch.cat([coord_pred, _charge_x0(model, k_hat)], dim=1)
     return loop.Prediction(x0=x0, aux=types_pred)
 
 
-def schedule(model, t):
-    """The ``schedule`` hook for UniGEM BFN models: per channel of the state (float64)."""
+def _joint_schedule(model):
+    """``t -> (mu, sigma)`` per channel of the state (float64), with the model's ``sigma1``
+    values read once (they may live on the device)."""
     s1c, s1h = bfn.as_float(model.sigma1_coord), bfn.as_float(model.sigma1_charges)
     parts = [(3, lambda u: bfn.bfn_schedule(u, s1c)), (1, lambda u: bfn.bfn_schedule(u, s1h))]
-    return bfn.joint_schedule(parts[:len(_widths(model))])(bfn.as_float(t))
+    return bfn.joint_schedule(parts[:len(_widths(model))])
+
+
+def schedule(model, t):
+    """The ``schedule`` hook for UniGEM BFN models: per channel of the state (float64)."""
+    return _joint_schedule(model)(bfn.as_float(t))
 
 
 def _optimal_sampling_chain(model, chain: loop.Chain, flat: FlatNoise, project) -> None:
@@ -108,7 +123,7 @@ def _optimal_sampling_chain(model, chain: loop.Chain, flat: FlatNoise, project) 
     schedule values at the clamped times ``max(t, t_min)``, the unused sender draw before each
     coordinate draw, the new coordinates clamped to +-10 and projected, the charge (without the
     head) updated by the native rule."""
-    s1c, s1h, t_min = model.sigma1_coord, bfn.as_float(model.sigma1_charges), float(model.t_min)
+    s1c, s1h, t_min = model.sigma1_coord.detach().cpu(), bfn.as_float(model.sigma1_charges), float(model.t_min)
     parts = [(3, lambda u: bfn.bfn_schedule_float32(max(u, t_min), s1c)), (1, lambda u: bfn.bfn_schedule(u, s1h))]
     widths = _widths(model)
     chain.schedule = bfn.joint_schedule(parts[:len(widths)])
@@ -142,13 +157,12 @@ def unigem_bfn_loop(model, active, n_samples, n_nodes, node_mask, edge_mask, con
         raise PatchError("stomax unigem_bfn: the bfn_str variant (sample_bfn_str) is not supported")
     dev = node_mask.device
     grid = bfn.bfn_grid(options, sample_steps, (bfn.as_float(model.sigma1_coord), bfn.as_float(model.sigma1_charges)))
-    mask_b = node_mask.squeeze(2).to(torch.bool)
-    counts = node_mask.reshape(node_mask.shape[0], -1).sum(dim=1).round().to(torch.long)
-    segment_ids = torch.repeat_interleave(torch.arange(node_mask.shape[0], device=dev), counts)
+    # the layout of the real atoms, from one host copy of the mask (one read per chain)
+    real = torch.nonzero(node_mask.reshape(node_mask.shape[0], -1).cpu() > 0.5)
+    rows = (real[:, 0] * node_mask.shape[1] + real[:, 1]).to(dev)
+    segment_ids = real[:, 0].to(dev)
     widths = _widths(model)
-
-    def project(x):
-        return model.zero_center_of_mass(x, segment_ids)
+    project = bfn.segment_projection(model, segment_ids, int(node_mask.shape[0]))
 
     like = torch.zeros((n_samples, n_nodes, sum(widths))).to(dev)
     mu_charge = torch.zeros((n_samples, n_nodes, 1)).to(dev)  # with the head: never updated
@@ -156,18 +170,18 @@ def unigem_bfn_loop(model, active, n_samples, n_nodes, node_mask, edge_mask, con
     def before_step(x):
         pos, charge = _padded(x, ctx)
         pos = _remove_mean_with_mask(torch.clamp(pos, min=-bfn.CLAMP, max=bfn.CLAMP) * node_mask, node_mask, model)
-        parts = [pos[mask_b]]
+        parts = [_flat(rows, pos)]
         if len(widths) > 1:
-            parts.append((torch.clamp(charge, min=-bfn.CLAMP, max=bfn.CLAMP) * node_mask)[mask_b])
+            parts.append(_flat(rows, torch.clamp(charge, min=-bfn.CLAMP, max=bfn.CLAMP) * node_mask))
         return torch.cat(parts, dim=1)
 
-    ctx = {"node_mask": node_mask, "edge_mask": edge_mask, "context": context, "mask_b": mask_b,
+    ctx = {"node_mask": node_mask, "edge_mask": edge_mask, "context": context, "rows": rows,
            "like": like, "mu_charge": mu_charge}
     flat = FlatNoise(active.rng, active.seed, segment_ids, active.molecules_seen)
     clamp = options.get("clamp_sender", sampler.native)
     chain = loop.Chain(model, sampler, noise=bfn.split_noise(flat, widths), context=ctx, before_step=before_step,
                        shape_noise=(bfn.clamp_sender if clamp else bfn.project_noise)(project),
-                       first_step=bfn.first_step_rule(options))
+                       first_step=bfn.first_step_rule(options), schedule=_joint_schedule(model))
     if flavour == "optimal_sampling":
         _optimal_sampling_chain(model, chain, flat, project)
 
@@ -186,11 +200,11 @@ def unigem_bfn_loop(model, active, n_samples, n_nodes, node_mask, edge_mask, con
     t_net, g_coord, g_charge = _t_net(model, grid[-2], n_samples, dev)
     if model.atom_type_pred:
         coord_final, types_final, _ = _call_net(model, t_net, mu_pos, charge, node_mask, edge_mask, context,
-                                                g_coord, g_charge)
+                                                g_coord, g_charge, rows)
         theta_traj.append((coord_final, types_final))
     else:
         coord_final, _, k_final = _call_net(model, t_net, mu_pos, charge, node_mask, edge_mask, context,
-                                            1 - model.sigma1_coord ** 2, 1 - model.sigma1_charges ** 2)
+                                            1 - model.sigma1_coord ** 2, 1 - model.sigma1_charges ** 2, rows)
         theta_traj.append((coord_final, _charge_x0(model, k_final)))
     bfn.warn_if_collapsed(x[:, :3], sampler)
     active.molecules_seen += int(node_mask.shape[0])

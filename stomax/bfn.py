@@ -213,6 +213,20 @@ def clamp_sender(project: Callable[[torch.Tensor], torch.Tensor], n_coords: int 
     return shape
 
 
+def segment_projection(model, segment_ids: torch.Tensor, n_mol: int):
+    """The BFN codebases' ``zero_center_of_mass(x, segment_ids)`` for a flat ``(n_nodes, D)``
+    state -- ``scatter_mean`` over each molecule (the one the upstream module imported:
+    torch_scatter or stomax's stand-in), that mean subtracted -- with the number of molecules
+    given, so a call never reads ``segment_ids.max()`` off the device."""
+    import sys
+
+    scatter_mean = sys.modules[type(model).__module__].scatter_mean
+
+    def project(x):
+        return x - scatter_mean(x, segment_ids, dim=0, dim_size=n_mol).index_select(0, segment_ids)
+    return project
+
+
 def project_noise(project: Callable[[torch.Tensor], torch.Tensor], n_coords: int = 3):
     """The loop's ``shape_noise`` without the clamp: project the coordinate channels of ``z``."""
     def shape(z, x0_hat, c, sampler):

@@ -319,3 +319,20 @@ def git_commit(checkout) -> str | None:
     except (OSError, subprocess.SubprocessError):
         return None
     return out.stdout.strip() or None if out.returncode == 0 else None
+
+
+def place(module: torch.nn.Module, device) -> torch.nn.Module:
+    """``module`` moved to ``device`` whole (in place): its parameters and buffers, and the
+    tensors upstream code keeps as plain attributes, which ``Module.to`` does not move (GeoBFN's
+    ``centers`` built on the hard-coded ``cuda:0`` and ``K_c``; UniGEM's BFN ``sigma1_coord``,
+    ``K_c``, ...); a submodule's ``device`` attribute follows.  0-dim attribute tensors stay on
+    the host: they mix with any device."""
+    device = torch.device(device)
+    module.to(device)
+    for mod in module.modules():
+        for name, value in list(vars(mod).items()):
+            if isinstance(value, torch.Tensor) and value.dim() and value.device != device:
+                setattr(mod, name, value.to(device))
+        if isinstance(vars(mod).get("device"), (str, torch.device)):  # a plain attribute, not a property
+            mod.device = device
+    return module

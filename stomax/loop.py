@@ -93,20 +93,20 @@ class ChainState:
         self.i = 0            # steps taken
         self.nfe = 0          # network calls made through the loop
         self.validated = False
-        self._ok = None       # all(isfinite) of every eps_hat and x_s so far (device bool)
-        self._eps_ok = None   # all(isfinite) of every eps_hat so far
-        self._n_ok = None     # steps taken while everything was finite (device int64)
+        self._bad = None      # any non-finite eps_hat or x_s so far (device bool: True = wrong)
+        self._eps_bad = None  # any non-finite eps_hat so far
+        self._n_ok = None     # steps taken before the first non-finite one (device int64)
 
     def watch(self, eps: torch.Tensor, x_s: torch.Tensor) -> None:
         """Fold one step's finiteness into the flags (device ops only)."""
-        eps_ok = finite_flag(eps)
-        ok = eps_ok & finite_flag(x_s)
-        if self._ok is None:
-            self._ok, self._eps_ok, self._n_ok = ok, eps_ok, ok.long()
+        eps_bad = ~finite_flag(eps)
+        bad = eps_bad | ~finite_flag(x_s)
+        if self._bad is None:
+            self._bad, self._eps_bad, self._n_ok = bad, eps_bad, (~bad).long()
         else:
-            self._ok = self._ok & ok
-            self._eps_ok = self._eps_ok & eps_ok
-            self._n_ok = self._n_ok + self._ok.long()
+            self._bad = self._bad | bad
+            self._eps_bad = self._eps_bad | eps_bad
+            self._n_ok = self._n_ok + (~self._bad).long()
 
     def due(self) -> bool:
         """Whether the flags are read after the step just taken (every ``check_every``, the last)."""
@@ -116,13 +116,13 @@ class ChainState:
     def check(self, x: torch.Tensor, sampler=None) -> None:
         """Read the flags (one host read); raise :class:`NonFiniteError` naming the first step
         that went non-finite (model time) and the molecules of ``x`` that are non-finite."""
-        if self._ok is None or bool(self._ok):
+        if self._bad is None or not bool(self._bad):
             return
         k = int(self._n_ok)
         t = self.grid[k] if self.grid is not None and k < len(self.grid) else None
         label = sampler.label() if hasattr(sampler, "label") else repr(sampler)
         what = ("eps_hat contains a non-finite value: the network output is broken"
-                if not bool(self._eps_ok) else f"sampler {label} produced a non-finite x_s")
+                if bool(self._eps_bad) else f"sampler {label} produced a non-finite x_s")
         raise NonFiniteError(_diverged(f"{what} (first at step {k + 1})", t, x))
 
 
@@ -230,9 +230,10 @@ def step(chain: Chain, x_t: torch.Tensor, t, s, *, at_t: tuple | None = None, at
     """One reverse step ``t -> s``; returns ``(x_s, prediction, step output)``.  ``at_t`` /
     ``at_s``: the schedule values if already known (the loop reuses ``s`` as the next ``t``).
 
-    ``state``: the chain's :class:`ChainState`.  With a validated state nothing here reads the
-    device (finiteness goes into the state's flags, read when :meth:`ChainState.due`); without
-    one, the step checks its values and finiteness at once (a single step called on its own).
+    ``state``: the chain's :class:`ChainState`.  With a state nothing here reads the device:
+    finiteness goes into the state's flags (read when :meth:`ChainState.due`), and a validated
+    state tells the built-in samplers to skip their value checks.  Without one, the step checks
+    its values and finiteness at once (a single step called on its own).
     ``host``: the step's :class:`Coefficients` on the host, for ``chain.shape_noise`` (default:
     the ones used)."""
     if chain.before_step is not None:
@@ -254,11 +255,9 @@ def step(chain: Chain, x_t: torch.Tensor, t, s, *, at_t: tuple | None = None, at
     if out is None:
         raise AdapterError(f"no sampler plugin implements a step for {sampler!r}")
     x_s = chain.project(out.x_s) if chain.project is not None else out.x_s
-    if state is None or not state.validated:
+    if state is None:
         if not all_finite(x_s):
             raise NonFiniteError(_diverged(f"sampler {sampler.label()} produced a non-finite x_s", t, x_s))
-        if state is not None:
-            state.i += 1
         return x_s, pred, out
     state.watch(eps, x_s)
     state.i += 1
@@ -306,5 +305,4 @@ def sample(chain: Chain, x: torch.Tensor, grid: Sequence, *,
                             host=Coefficients(*host[i], *host[i + 1]))
         if callback is not None:
             callback(StepInfo(i, t, s, pred, out, x))
-    state.check(x, chain.sampler)
-    return x
+    return x  # (the last step read the flags: ChainState.due)

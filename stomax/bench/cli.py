@@ -25,11 +25,12 @@ Examples:
 
 
 def _device(value: str) -> str:
-    if value != "auto":
-        return value
-    import torch
+    from ..device import DeviceError, resolve_device
 
-    return "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        return str(resolve_device(value))
+    except DeviceError as exc:
+        raise click.ClickException(str(exc)) from None
 
 
 def _fail(exc: Exception):

@@ -56,8 +56,11 @@ class EmbeddedModel(nn.Module):
         if node_mask is not None:
             node_mask = node_mask.reshape(B, N).bool()
         dt = self.autocast_dtype
-        with torch.autocast(x_t.device.type, dtype=dt or torch.bfloat16, enabled=dt is not None):
+        if dt is None:
             ex, eh = self.net(x_t[..., :3], x_t[..., 3:], t, node_mask)
+        else:
+            with torch.autocast(x_t.device.type, dtype=dt):
+                ex, eh = self.net(x_t[..., :3], x_t[..., 3:], t, node_mask)
         return torch.cat([ex.to(x_t.dtype), eh.to(x_t.dtype)], dim=-1)
 
     def forward(self, x_t, t, node_mask=None):

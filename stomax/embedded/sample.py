@@ -97,9 +97,11 @@ def _sample_batch(model: EmbeddedModel, n: int, indices, grid, sampler, seed, pr
     pos = remove_mean(xh[..., :3], mask) * NORM_X
     onehot = z[..., 3:3 + model.num_classes] * NORM_ONEHOT
     types = onehot.argmax(-1)
-    charges = torch.round(z[..., -1] * NORM_CHARGE).long()
-    return (pos.cpu().numpy().astype(np.float32), types.cpu().numpy().astype(np.int64),
-            charges.cpu().numpy())
+    charges = torch.round(z[..., -1] * NORM_CHARGE)
+    # to the host once: positions, types and charges side by side (small integers are exact)
+    out = torch.cat([pos, types.unsqueeze(-1).to(pos.dtype), charges.unsqueeze(-1).to(pos.dtype)], -1)
+    out = out.cpu().numpy()
+    return out[..., :3].astype(np.float32), out[..., 3].astype(np.int64), out[..., 4].astype(np.int64)
 
 
 def sample(model: EmbeddedModel, n_samples: int, sampler="default", *, n_steps: int | None = None,

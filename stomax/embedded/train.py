@@ -221,17 +221,13 @@ def _parse_stop(s):
 
 
 def pick_device(spec: str) -> torch.device:
-    """``auto`` (cuda when available), ``cpu``, ``cuda`` or ``cuda:N``, with a clear error."""
-    if spec == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    """``auto`` (cuda where it works), ``cpu``, ``cuda`` or ``cuda:N``, with a clear error."""
+    from stomax.device import DeviceError, resolve_device
+
     try:
-        dev = torch.device(spec)
-    except RuntimeError as exc:
-        raise SystemExit(f"--device {spec!r}: {exc}; use cpu, cuda, cuda:N or auto") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise SystemExit(f"--device {spec}: CUDA is not available to torch {torch.__version__}; "
-                         "use --device cpu (or install a CUDA build of torch)")
-    return dev
+        return resolve_device(spec)
+    except DeviceError as exc:
+        raise SystemExit(str(exc)) from None
 
 
 def build_parser():
