@@ -220,7 +220,9 @@ def segment_projection(model, segment_ids: torch.Tensor, n_mol: int):
     given, so a call never reads ``segment_ids.max()`` off the device."""
     import sys
 
-    scatter_mean = sys.modules[type(model).__module__].scatter_mean
+    scatter_mean = getattr(sys.modules.get(type(model).__module__), "scatter_mean", None)
+    if scatter_mean is None:  # not the layout this was written for: upstream's own (reads the ids)
+        return lambda x: model.zero_center_of_mass(x, segment_ids)
 
     def project(x):
         return x - scatter_mean(x, segment_ids, dim=0, dim_size=n_mol).index_select(0, segment_ids)
