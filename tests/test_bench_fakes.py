@@ -6,6 +6,9 @@ molecule's own seed ``molecule_seed(seed, global index)``; the jitter depends on
 the step count, so samplers get different (but reproducible) metrics.  Load it as a plugin with
 ``stomax.bench.plugins.import_plugin(__file__)`` or ``stomax bench --plugin THIS_FILE``.
 ``STOMAX_FAKE_DELAY`` (seconds per molecule) slows it down for the kill / resume test.
+It takes ``spacing=`` and reports the network calls per chain (``nfe``) like the real adapters.
+The plugin also brings a sampler ``fake2call`` (DDIM's step, two network calls a step, like
+``heun``) for the ``--nfe`` tests.
 """
 from __future__ import annotations
 
@@ -18,6 +21,7 @@ import numpy as np
 from stomax.adapter import Adapter
 from stomax.hookspecs import hookimpl
 from stomax.noise import molecule_seed
+from stomax.samplers import Sampler, SamplerSpec
 
 TEMPLATES = ("C", "N", "O", "CC", "CO", "C=O", "C#N", "CN", "CCO", "C=C", "OC=O", "CC#N", "NC=O", "CF")
 SYMBOL_INDEX = {"H": 0, "C": 1, "N": 2, "O": 3, "F": 4}
@@ -56,6 +60,7 @@ def jitter_scale(config: dict, n_steps) -> float:
 class FakeAdapter(Adapter):
     name = "benchfake"
     summary = "bench test double: jittered small molecules, deterministic per molecule"
+    final_calls = 1  # the network calls a chain makes outside its steps (the final decode)
 
     def load_model(self, model_path=None, checkout=None, device="cpu"):
         if os.environ.get("STOMAX_FAKE_CHATTER"):  # talk like an upstream codebase does
@@ -72,7 +77,7 @@ class FakeAdapter(Adapter):
                 "model": "benchfake"}
 
     def sample_molecules(self, model, n_samples, sampler, *, n_steps=None, seed=0, first_index=0,
-                         batch_size=100, progress=None):
+                         batch_size=100, progress=None, spacing="uniform"):
         delay = float(os.environ.get("STOMAX_FAKE_DELAY", "0") or 0)
         scale = jitter_scale(sampler.config(), n_steps)
         pos = np.zeros((n_samples, N_MAX, 3), np.float32)
@@ -93,15 +98,39 @@ class FakeAdapter(Adapter):
                 time.sleep(delay)
             if progress is not None and ((k + 1) % batch_size == 0 or k + 1 == n_samples):
                 progress(k + 1)
-        return {"positions": pos, "atom_types": types, "node_mask": mask}
+        steps = 50 if n_steps is None else int(n_steps)
+        calls = sampler.calls(steps) if hasattr(sampler, "calls") else steps
+        return {"positions": pos, "atom_types": types, "node_mask": mask, "nfe": calls + self.final_calls}
 
 
 ADAPTER = FakeAdapter()
 
 
+class TwoCallSampler(Sampler):
+    """DDIM's rule, counted as two network calls per step (a stand-in for ``heun``)."""
+
+    calls_per_step = 2
+
+    def calls(self, n_steps: int) -> int:
+        return 2 * int(n_steps)
+
+
+def make_two_call(*, temperature=1.0):
+    from stomax import family
+
+    return TwoCallSampler("fake2call", family.gamma_ddim, mean="ddim", var="sde", temperature=temperature,
+                          params={})
+
+
 @hookimpl
 def stomax_adapters():
     return [ADAPTER]
+
+
+@hookimpl
+def stomax_samplers():
+    return [SamplerSpec("fake2call", "bench test double: DDIM, two calls per step", make_two_call,
+                        {"temperature": "factor on the variance (1.0)"})]
 
 
 # ------------------------------------------------------------------ the fake's own contract

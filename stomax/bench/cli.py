@@ -8,6 +8,7 @@ from __future__ import annotations
 import click
 
 from ..errors import StomaxError
+from .grid import DEFAULT_SPACING
 from .runner import (DEFAULT_BATCH_SIZE, DEFAULT_N_SAMPLES, DEFAULT_SAMPLERS, DEFAULT_STEPS,
                      MOLECULES_DRAWN, render_report, run_bench)
 
@@ -16,6 +17,8 @@ Examples:
   stomax bench                                   # embedded model: default vs stomax vs ddim,
                                                  # native 1000 steps (the paper's setting)
   stomax bench --steps 50 --n-samples 100        # the few-step contrast
+  stomax bench --samplers default,stomax,dpmpp_2m,dpmpp_2m_sde,sa_solver,heun \
+               --nfe 10,20,50,100,200 --out nfe     # quality vs network calls -> nfe/nfe.png
   stomax bench --samplers interp --param p_prime=0,0.25,0.5,0.75,1 \\
                --param p_double_prime=0,0.25,0.5,0.75 --out sweep   # Fig. 1 -> sweep/interp.png
   stomax bench --model edm:outputs/edm_qm9 --checkout ~/e3_diffusion_for_molecules \\
@@ -54,8 +57,14 @@ def _fail(exc: Exception):
               help="Sweep a sampler parameter (a comma list is a grid; several --param make a "
                    "product; p_prime and p_double_prime are joined, not multiplied). Applies to "
                    "the samplers that take it.")
-@click.option("--steps", default=DEFAULT_STEPS, show_default=True,
-              help="Comma list of step counts ('native' = the model's own grid).")
+@click.option("--steps", default=None,
+              help=f"Comma list of step counts ('native' = the model's own grid) [default: {DEFAULT_STEPS}].")
+@click.option("--nfe", default=None, metavar="N[,M...]",
+              help="Instead of --steps: network calls per chain; each sampler gets the step count "
+                   "that spends them (heun: about N/2 steps).  Draws OUT/nfe.png.")
+@click.option("--spacing", default=DEFAULT_SPACING, show_default=True, metavar="uniform|logsnr|karras",
+              help="Where a chain's time points lie (a comma list is a grid); a sampler given as "
+                   "'NAME(spacing=logsnr)' keeps its own.")
 @click.option("--n-samples", type=click.IntRange(min=1), default=DEFAULT_N_SAMPLES, show_default=True,
               help="Molecules per seed and row.")
 @click.option("--seeds", default="0", show_default=True, help="Comma list or range A-B.")
@@ -94,7 +103,7 @@ def _fail(exc: Exception):
 @click.option("--report-only", is_flag=True, help="Only re-render the reports from the shards in --out.")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bars.")
 @click.pass_context
-def bench_command(ctx, models, checkouts, samplers, params, steps, n_samples, seeds, batch_size,
+def bench_command(ctx, models, checkouts, samplers, params, steps, nfe, spacing, n_samples, seeds, batch_size,
                   shard_size, out, dataset, protocol, novelty, data_row, executor, device, threads, ray_address,
                   ray_num_cpus, plugins, write_mols, png_molecules, report_only, progress):
     """Benchmark samplers on a trained model: the paper's table (and Fig. 1 for
@@ -114,7 +123,8 @@ def bench_command(ctx, models, checkouts, samplers, params, steps, n_samples, se
                           molecules=png_molecules if write_mols else None, progress=progress, echo=click.echo)
             return
         run_bench(model=list(models), checkout=list(checkouts), samplers=samplers, params=params, steps=steps,
-                  n_samples=n_samples, seeds=seeds, batch_size=batch_size, shard_size=shard_size,
+                  nfe=nfe, spacing=spacing, n_samples=n_samples, seeds=seeds, batch_size=batch_size,
+                  shard_size=shard_size,
                   out=out, dataset=dataset, protocol=protocol, executor=executor,
                   device=_device(device), threads=threads, plugins=plugins, ray_address=ray_address,
                   ray_num_cpus=ray_num_cpus, novelty=novelty, data_row=data_row,

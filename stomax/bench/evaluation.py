@@ -60,7 +60,9 @@ def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, proto
                   allow_partial: bool = True, run_hash: str | None = None,
                   molecules: tuple | None = None) -> dict:
     """Score the finished shards among ``refs`` (one cell).  Returns ``{"metrics", "per_seed",
-    "std", "n", "n_expected", "complete", "sampling_seconds", "env", "model_info"}``.
+    "std", "n", "n_expected", "complete", "sampling_seconds", "env", "model_info", "nfe",
+    "nfe_values"}`` (``nfe``: the network calls per chain the shards' manifests record, None when
+    none does; ``nfe_values``: every value recorded, when they differ).
     ``molecules=(sdf path, png path, n drawn)`` also writes the cell's molecules (rewritten
     whenever the scores are, and when a file is missing)."""
     done = [r for r in refs if store.is_done(r, run_hash)]  # shards of another run never count
@@ -68,8 +70,10 @@ def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, proto
     n_expected = sum(r.count for r in refs)
     if not done or (not complete and not allow_partial):
         return {"metrics": None, "per_seed": {}, "std": {}, "n": 0, "n_expected": n_expected,
-                "complete": False, "sampling_seconds": 0.0, "env": None, "model_info": None}
+                "complete": False, "sampling_seconds": 0.0, "env": None, "model_info": None,
+                "nfe": None, "nfe_values": None}
     manifests = [store.manifest(r) for r in done]
+    nfe = recorded_nfe(manifests)
     for r, m in zip(done, manifests):  # also guards the cached scores below
         npz, _ = store.paths(r)
         if sha256_file(npz) != m.get("samples_sha256"):
@@ -81,7 +85,7 @@ def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, proto
     cached = _cached(cache, cache_key, "result")
     if cached is not None and (molecules is None or (molecules[0].exists()
                                                      and (not molecules[2] or molecules[1].exists()))):
-        return cached
+        return {**cached, **nfe}
     by_seed: dict[int, list[dict]] = {}
     for r in done:
         arrays, _ = store.load_shard(r, verify=False)
@@ -103,7 +107,14 @@ def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, proto
               "sampling_seconds": round(sum(m["timing"]["seconds"] for m in manifests), 3),
               "env": manifests[0].get("env"), "model_info": manifests[0].get("model_info")}
     write_json_atomic(cache, {"cache_key": cache_key, "result": result})
-    return result
+    return {**result, **nfe}
+
+
+def recorded_nfe(manifests: Sequence[dict]) -> dict:
+    """``{"nfe", "nfe_values"}`` of a cell's shard manifests: the network calls per chain they
+    record (the largest, with every distinct value in ``nfe_values`` when they differ)."""
+    values = sorted({int(m["nfe"]) for m in manifests if m.get("nfe") is not None})
+    return {"nfe": values[-1] if values else None, "nfe_values": values if len(values) > 1 else None}
 
 
 def _cached(path, key: str, field: str):

@@ -7,13 +7,18 @@ several ``--param`` make a product.  A parameter applies only to the samplers th
 (``temperature`` to all of them, ``p_prime`` only to ``interp``); ``p_prime`` and
 ``p_double_prime`` are the two interpolation *axes*: their values are joined, not multiplied, so
 ``--samplers interp --param p_prime=0,0.5,1 --param p_double_prime=0,0.5`` gives five cells.
+
+``--spacing`` (a comma list, or ``NAME(spacing=...)`` inline) places a chain's time points:
+``uniform`` (the models' own grid; a cell at uniform spacing keeps the key it had before spacings
+existed), ``logsnr`` or ``karras``.  ``--nfe N[,M,...]`` replaces ``--steps``: each sampler gets
+the step count that spends N network calls on one chain (:func:`cells_for_nfe`).
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Iterable, Sequence
 
 from ..errors import SamplerValueError
@@ -23,6 +28,9 @@ from ..params import parse_value
 EXCLUSIVE_AXES: tuple[tuple[str, ...], ...] = (("p_prime", "p_double_prime"),)
 #: parameters the bench sets itself; a user may not sweep them
 RESERVED_PARAMS = ("rng", "seed")
+#: step spacings a cell can ask the adapters for (``sample_molecules(..., spacing=...)``)
+SPACINGS = ("uniform", "logsnr", "karras")
+DEFAULT_SPACING = "uniform"
 
 
 class BenchConfigError(SamplerValueError):
@@ -150,6 +158,37 @@ def parse_steps(text: str | int | Sequence | None) -> list[int | None]:
     return list(dict.fromkeys(out))
 
 
+def parse_spacings(text: str | Sequence[str] | None) -> list[str]:
+    """``"uniform,logsnr"`` -> ["uniform", "logsnr"]; None -> ["uniform"]."""
+    if text is None:
+        return [DEFAULT_SPACING]
+    parts = split_top(text) if isinstance(text, str) else [str(t).strip() for t in text]
+    bad = [p for p in parts if p.lower() not in SPACINGS]
+    if bad or not parts:
+        raise BenchConfigError(f"--spacing expects {' | '.join(SPACINGS)} (or a comma list of them), "
+                               f"got {', '.join(map(repr, bad)) or 'nothing'}")
+    return list(dict.fromkeys(p.lower() for p in parts))
+
+
+def parse_nfe(text: str | int | Sequence | None) -> list[int] | None:
+    """``"10,20,50"`` -> [10, 20, 50] (network calls per chain); None -> None."""
+    if text is None:
+        return None
+    parts = [text] if isinstance(text, int) else split_top(text) if isinstance(text, str) else list(text)
+    out = []
+    for p in parts:
+        try:
+            n = int(p)
+        except (TypeError, ValueError):
+            raise BenchConfigError(f"--nfe expects integers (network calls per chain), got {p!r}") from None
+        if n < 1:
+            raise BenchConfigError(f"--nfe must be >= 1, got {n}")
+        out.append(n)
+    if not out:
+        raise BenchConfigError("--nfe is empty")
+    return list(dict.fromkeys(out))
+
+
 def parse_seeds(text: str | Sequence[int] | int) -> list[int]:
     """``"0,1,2"`` or ``"0-4"`` (inclusive range) -> list of ints."""
     if isinstance(text, int):
@@ -185,16 +224,24 @@ class Cell:
     steps: int | None = None
     #: the key recorded in an existing run's bench.json (reports reuse it as is)
     stored_key: str | None = field(default=None, compare=False)
+    #: where the chain's time points lie (``uniform``: the model's own grid)
+    spacing: str = DEFAULT_SPACING
+    #: the ``--nfe`` budget this cell's step count was chosen for (not part of its identity)
+    nfe_target: int | None = field(default=None, compare=False)
 
     def spec(self) -> dict:
         """What identifies the cell: the built sampler's own description (so ``p_prime=0`` and
-        ``p_prime=0.0`` are one cell) and the step count."""
+        ``p_prime=0.0`` are one cell), the step count and a spacing other than uniform (so
+        cells of runs from before spacings keep their keys)."""
         smp = self.build_sampler(None)
         if hasattr(smp, "config"):
             conf = {k: v for k, v in smp.config().items() if k not in ("seed", "rng")}
         else:  # a third-party sampler object without config()
             conf = {"name": self.sampler, "params": self.params}
-        return {"sampler": self.sampler, "sampler_config": canonical(conf), "steps": self.steps}
+        spec = {"sampler": self.sampler, "sampler_config": canonical(conf), "steps": self.steps}
+        if self.spacing != DEFAULT_SPACING:
+            spec["spacing"] = self.spacing
+        return spec
 
     def key(self) -> str:
         if self.stored_key:
@@ -203,7 +250,8 @@ class Cell:
 
     def label(self) -> str:
         smp = self.build_sampler(None)
-        return smp.label() if hasattr(smp, "label") else self.sampler
+        base = smp.label() if hasattr(smp, "label") else self.sampler
+        return base if self.spacing == DEFAULT_SPACING else f"{base}[{self.spacing}]"
 
     def build_sampler(self, seed: int | None = None):
         """The :class:`stomax.Sampler` of this cell, with per-molecule noise."""
@@ -236,8 +284,10 @@ def _axes_for(name: str, spec_params: Iterable[str] | None,
 
 
 def expand(samplers: Sequence[tuple[str, dict]], sweeps: Sequence[tuple[str, list[Any]]],
-           steps: Sequence[int | None]) -> list[Cell]:
-    """Every cell of the grid, in a stable order (samplers as given, then params, then steps).
+           steps: Sequence[int | None], spacings: Sequence[str] = (DEFAULT_SPACING,)) -> list[Cell]:
+    """Every cell of the grid, in a stable order (samplers as given, then params, then steps,
+    then spacings).  A sampler given as ``NAME(spacing=S)`` has spacing ``S`` whatever
+    ``spacings`` says.
 
     Each sampler is built once here so a bad name or value fails before anything runs.
     """
@@ -252,6 +302,9 @@ def expand(samplers: Sequence[tuple[str, dict]], sweeps: Sequence[tuple[str, lis
     used: set[str] = set()
     cells: list[Cell] = []
     for name, fixed in samplers:
+        fixed = dict(fixed)
+        own = [fixed.pop("spacing")] if "spacing" in fixed else None
+        mine = parse_spacings(own) if own is not None else list(spacings)
         if name not in specs:
             raise BenchConfigError(f"unknown sampler {name!r}; known samplers: {', '.join(sorted(specs))}")
         accepted = specs[name].params or {}
@@ -263,7 +316,7 @@ def expand(samplers: Sequence[tuple[str, dict]], sweeps: Sequence[tuple[str, lis
             used.update(combo)
             params = {**fixed, **combo}
             for k in steps:
-                cells.append(Cell(name, canonical(params), k))
+                cells.extend(Cell(name, canonical(params), k, spacing=sp) for sp in mine)
     unused = [k for k in keys if k not in used]
     if unused:
         raise BenchConfigError(f"--param {', '.join(unused)} is taken by none of the samplers "
@@ -278,4 +331,25 @@ def expand(samplers: Sequence[tuple[str, dict]], sweeps: Sequence[tuple[str, lis
         if c.key() not in seen:
             seen.add(c.key())
             out.append(c)
+    return out
+
+
+def cells_for_nfe(cells: Sequence[Cell], nfes: Sequence[int], final_calls: int) -> list[Cell]:
+    """Each cell at every budget of ``nfes``: the step count that spends that many network calls
+    on one chain (:func:`stomax.solvers.steps_for_nfe`; ``final_calls`` = the calls a chain of the
+    model makes outside its steps).  Budgets that give a sampler the same step count are one cell."""
+    from ..solvers import steps_for_nfe
+
+    out, seen = [], set()
+    for c in cells:
+        smp = c.build_sampler(None)
+        for n in nfes:
+            try:
+                k = int(steps_for_nfe(smp, int(n), int(final_calls)))
+            except (TypeError, ValueError) as exc:
+                raise BenchConfigError(f"--nfe {n} for sampler {c.label()}: {exc}") from exc
+            cell = replace(c, steps=k, nfe_target=int(n))
+            if cell.key() not in seen:
+                seen.add(cell.key())
+                out.append(cell)
     return out

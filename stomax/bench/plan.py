@@ -15,7 +15,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .grid import BenchConfigError, Cell, canonical, config_hash
+from .grid import DEFAULT_SPACING, BenchConfigError, Cell, canonical, config_hash
 from .store import ShardRef
 
 DEFAULT_SHARD_SIZE = 100
@@ -167,7 +167,8 @@ class BenchPlan:
         the rows without loading any model."""
         return {"config": self.config(),
                 "rows": [{"key": key, "model": self.labels[i], "cell_key": c.key(), "sampler": c.sampler,
-                          "params": canonical(c.params), "steps": c.steps, "label": c.label()}
+                          "params": canonical(c.params), "steps": c.steps, "spacing": c.spacing,
+                          "nfe_target": c.nfe_target, "label": c.label()}
                          for i, c, key in self.rows()]}
 
 
@@ -179,7 +180,8 @@ def plan_from_record(record: dict) -> BenchPlan:
     for r in record["rows"]:
         if r["cell_key"] not in seen:
             seen.add(r["cell_key"])
-            cells.append(Cell(r["sampler"], r.get("params") or {}, r.get("steps"), stored_key=r["cell_key"]))
+            cells.append(Cell(r["sampler"], r.get("params") or {}, r.get("steps"), stored_key=r["cell_key"],
+                              spacing=r.get("spacing") or DEFAULT_SPACING, nfe_target=r.get("nfe_target")))
     plan = BenchPlan(models=models, cells=cells, seeds=[int(s) for s in conf["seeds"]],
                      n_samples=int(conf["n_samples"]), dataset=conf.get("dataset", "qm9"),
                      shard_size=int(conf["shard_size"]), batch_size=int(conf.get("batch_size", 100)),

@@ -6,7 +6,8 @@ import csv
 import io
 from typing import Sequence
 
-from .grid import canonical_json
+from ..errors import StomaxError
+from .grid import DEFAULT_SPACING, Cell, canonical_json
 from .plan import BenchPlan, steps_label
 from .store import Store, utcnow, write_json_atomic, write_text_atomic
 
@@ -27,6 +28,27 @@ def hardware_label(env: dict | None) -> str:
     return f"CPU {cpu} ({th} torch thread{'s' if th != 1 else ''}, {cores} cores)"
 
 
+def computed_nfe(adapter_name: str, cell: Cell) -> int | None:
+    """The network calls per chain of a cell whose shards record none (runs from before NFE
+    counting): its steps' calls plus the adapter's ``final_calls``
+    (:func:`stomax.solvers.nfe_of`); None on the native grid (its length is the model's) or when
+    the sampler cannot be built here (a plugin that is not loaded)."""
+    from ..plugins import get_adapter
+    from ..solvers import nfe_of
+
+    if cell.steps is None:
+        return None
+    try:
+        sampler = cell.build_sampler(None)
+    except StomaxError:
+        return None
+    try:
+        final = int(getattr(get_adapter(adapter_name), "final_calls", 1))
+    except StomaxError:
+        final = 1
+    return int(nfe_of(sampler, int(cell.steps), final))
+
+
 def build_rows(plan: BenchPlan, evaluated: dict[str, dict], labels: dict[str, str],
                run_hash: str) -> list[dict]:
     rows = []
@@ -36,13 +58,19 @@ def build_rows(plan: BenchPlan, evaluated: dict[str, dict], labels: dict[str, st
         row = {
             "model": plan.labels[i], "model_spec": plan.models[i].as_dict(),
             "sampler": cell.sampler, "params": dict(cell.params), "label": labels[key],
-            "steps": cell.steps, "seeds": list(plan.seeds), "n": ev["n"],
+            "steps": cell.steps, "spacing": cell.spacing, "nfe_target": cell.nfe_target,
+            "seeds": list(plan.seeds), "n": ev["n"],
             "n_expected": ev["n_expected"], "complete": ev["complete"], "row_key": key,
             "cell_key": cell.key(), "run_hash": run_hash,
         }
         for k in ("atom_stability", "mol_stability", "validity", "uniqueness", "valid_and_unique",
                   "novelty", "n_molecules", "n_atoms", "dataset", "protocol", "stomax_version"):
             row[k] = m.get(k)
+        nfe = ev.get("nfe")
+        row["nfe_computed"] = nfe is None and ev["n"] > 0
+        row["nfe"] = computed_nfe(plan.models[i].adapter, cell) if row["nfe_computed"] else nfe
+        row["nfe_computed"] = row["nfe_computed"] and row["nfe"] is not None
+        row["nfe_values"] = ev.get("nfe_values")
         row["std"] = ev.get("std") or {}
         row["per_seed"] = ev.get("per_seed") or {}
         row["sampling_seconds"] = ev.get("sampling_seconds")
@@ -55,6 +83,9 @@ def build_rows(plan: BenchPlan, evaluated: dict[str, dict], labels: dict[str, st
 def header(plan: BenchPlan, rows: Sequence[dict], protocol: str) -> str:
     env = next((r["env"] for r in rows if r.get("env")), None)
     steps = sorted({steps_label(r["steps"]) for r in rows}, key=lambda s: (s == "native", s.zfill(8)))
+    budgets = sorted({r["nfe_target"] for r in rows if r.get("nfe_target") is not None})
+    grid = (f"NFE {', '.join(map(str, budgets))} (network calls per chain)" if budgets
+            else f"{', '.join(steps)} steps")
     models = []
     for lab in plan.labels:
         sha = (plan.model_infos.get(lab) or {}).get("checkpoint_sha256")
@@ -62,7 +93,7 @@ def header(plan: BenchPlan, rows: Sequence[dict], protocol: str) -> str:
     seeds = len(plan.seeds)
     return (f"{plan.dataset.upper()}, model{'s' if len(models) > 1 else ''} {', '.join(models)}: "
             f"{plan.n_samples} molecules x {seeds} seed{'s' if seeds != 1 else ''} per row, "
-            f"{', '.join(steps)} steps, {protocol} protocol, {hardware_label(env)}")
+            f"{grid}, {protocol} protocol, {hardware_label(env)}")
 
 
 def _pct(row: dict, key: str, with_std: bool) -> str:
@@ -76,6 +107,18 @@ def _pct(row: dict, key: str, with_std: bool) -> str:
     return s
 
 
+def _nfe(row: dict) -> str:
+    if row.get("nfe") is None:
+        return "–"
+    vals = row.get("nfe_values")
+    return (f"{vals[0]}–{vals[-1]}" if vals else str(row["nfe"])) + ("†" if row.get("nfe_computed") else "")
+
+
+def _group(row: dict) -> tuple:
+    """Rows of one ``--nfe`` budget (else of one step count) are printed together."""
+    return ("nfe", row["nfe_target"]) if row.get("nfe_target") is not None else ("steps", row["steps"])
+
+
 def markdown(rows: Sequence[dict], title: str, data: dict | None = None) -> str:
     many_models = len({r["model"] for r in rows}) > 1
     many_steps = len({steps_label(r["steps"]) for r in rows}) > 1
@@ -83,22 +126,24 @@ def markdown(rows: Sequence[dict], title: str, data: dict | None = None) -> str:
     metric_cols = list(TABLE_COLUMNS)
     if any(r.get("novelty") is not None for r in rows):
         metric_cols.append(("Novel (%)", "novelty"))
+    with_nfe = any(r.get("nfe") is not None for r in rows)
     cols = (["Model"] if many_models else []) + ["Sampler"] + (["Steps"] if many_steps else []) \
-        + [c for c, _ in metric_cols] + ["n"]
+        + (["NFE"] if with_nfe else []) + [c for c, _ in metric_cols] + ["n"]
+    n_num = len(metric_cols) + 1 + with_nfe
     lines = [f"**{title}**", "", "| " + " | ".join(cols) + " |",
-             "|" + "|".join(["---"] * (len(cols) - len(metric_cols) - 1) + ["---:"] * (len(metric_cols) + 1)) + "|"]
+             "|" + "|".join(["---"] * (len(cols) - n_num) + ["---:"] * n_num) + "|"]
     models = list(dict.fromkeys(r["model"] for r in rows))
-    steps_order = list(dict.fromkeys(r["steps"] for r in rows))
-    rows = sorted(rows, key=lambda r: (models.index(r["model"]), steps_order.index(r["steps"])))  # stable
+    groups = list(dict.fromkeys(_group(r) for r in rows))
+    rows = sorted(rows, key=lambda r: (models.index(r["model"]), groups.index(_group(r))))  # stable
     partial = False
     if data is not None:
         lead = (["Data"] if many_models else []) + (["–"] if many_models else ["Data"]) \
-            + (["–"] if many_steps else [])
+            + (["–"] if many_steps else []) + (["–"] if with_nfe else [])
         lines.append("| " + " | ".join(lead + [_pct(data, k, False) for _, k in metric_cols]
                                         + [str(data.get("n_molecules"))]) + " |")
     for r in rows:
         cells = ([r["model"]] if many_models else []) + [r["label"]] \
-            + ([steps_label(r["steps"])] if many_steps else [])
+            + ([steps_label(r["steps"])] if many_steps else []) + ([_nfe(r)] if with_nfe else [])
         cells += [_pct(r, k, with_std) for _, k in metric_cols]
         n = str(r["n"])
         if not r["complete"]:
@@ -113,6 +158,10 @@ def markdown(rows: Sequence[dict], title: str, data: dict | None = None) -> str:
         shown = f"{secs:.0f}" if secs >= 10 else f"{secs:.2f}"
         lines += ["", f"Sampling time: {shown} s in total over {sum(r['n'] for r in rows)} molecules "
                       "(sum over shards; scoring not included)."]
+    if with_nfe:
+        lines += ["", "NFE: network calls per chain, the calls outside its steps (final decode) included."
+                  + (" † computed as steps × calls per step + final calls: the shards record no NFE."
+                     if any(r.get("nfe_computed") for r in rows) else "")]
     if data is not None:
         lines += ["", f"Data: {data['source']}, scored the same way."]
     if with_std:
@@ -123,10 +172,12 @@ def markdown(rows: Sequence[dict], title: str, data: dict | None = None) -> str:
 def to_csv(rows: Sequence[dict]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["model", "sampler", "label", "params", "steps", "seeds", "n", "complete", *CSV_METRICS,
+    w.writerow(["model", "sampler", "label", "params", "steps", "spacing", "nfe", "nfe_computed", "seeds", "n", "complete", *CSV_METRICS,
                 "dataset", "protocol", "stomax_version", "row_key"])
     for r in rows:
         w.writerow([r["model"], r["sampler"], r["label"], canonical_json(r["params"]), steps_label(r["steps"]),
+                    r.get("spacing") or DEFAULT_SPACING, "" if r.get("nfe") is None else r["nfe"],
+                    bool(r.get("nfe_computed")),
                     " ".join(map(str, r["seeds"])), r["n"], r["complete"],
                     *[("" if r.get(k) is None else r[k]) for k in CSV_METRICS],
                     r.get("dataset"), r.get("protocol"), r.get("stomax_version"), r["row_key"]])

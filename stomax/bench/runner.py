@@ -13,12 +13,13 @@ from ..errors import StomaxError
 from .evaluation import training_sample_row
 from .evaluation import evaluate_cell
 from .executors import EXECUTORS, check_ray_address, import_ray, run_local, run_ray
-from .grid import BenchConfigError, expand, parse_param, parse_samplers, parse_seeds, parse_steps
+from .grid import (DEFAULT_SPACING, BenchConfigError, cells_for_nfe, expand, parse_nfe, parse_param,
+                   parse_samplers, parse_seeds, parse_spacings, parse_steps)
 from .plan import DEFAULT_SHARD_SIZE, BenchPlan, parse_model, plan_from_record, unique_labels
-from .plots import draw_interpolation
+from .plots import draw_interpolation, draw_nfe
 from .report import build_rows, write_reports
 from .store import BenchStoreError, Store
-from .worker import load_plugins, set_threads
+from .worker import load_plugins, set_threads, spacing_kwargs
 
 #: the out-of-the-box run is the paper's comparison: the embedded model on its native 1000-step
 #: grid, default vs StoMax vs DDIM, sized to finish in under 5 minutes on 2 CPU cores
@@ -63,7 +64,8 @@ def checkout_for(model: str, checkout) -> str | None:
 
 def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequence[str] | None = None,
               samplers: str | Sequence[str] = DEFAULT_SAMPLERS, params: Sequence[str] = (),
-              steps: str | Sequence = DEFAULT_STEPS, n_samples: int = DEFAULT_N_SAMPLES,
+              steps: str | Sequence | None = None, nfe: str | Sequence[int] | None = None,
+              spacing: str | Sequence[str] = DEFAULT_SPACING, n_samples: int = DEFAULT_N_SAMPLES,
               seeds: str | Sequence[int] = "0", batch_size: int = DEFAULT_BATCH_SIZE,
               shard_size: int | None = None, out: str | Path | None = None,
               dataset: str | None = None, protocol: str = "edm", executor: str = "local",
@@ -73,7 +75,10 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
               progress: bool = True, echo: Callable[[str], None] = print) -> dict:
     """Run (or resume) a bench and write its reports.  Returns ``{"out", "rows", "markdown",
     "figures", "sampled", "reused"}``.  ``molecules``: write ``OUT/molecules/<row>.sdf`` and a
-    PNG of the first ``molecules`` molecules per row (0: the SDF only, None: neither)."""
+    PNG of the first ``molecules`` molecules per row (0: the SDF only, None: neither).
+    ``steps`` (default: the model's native grid) and ``nfe`` (network calls per chain, each
+    sampler at the step count that spends them) are exclusive; ``spacing``: uniform, logsnr or
+    karras (or a comma list of them)."""
     if executor not in EXECUTORS:
         raise BenchConfigError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     if executor == "ray":
@@ -84,7 +89,12 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
         raise BenchConfigError(f"--batch-size must be >= 1, got {batch_size}")
     load_plugins(plugins)
     set_threads(threads, device)
-    cells = expand(parse_samplers(samplers), [parse_param(p) for p in params], parse_steps(steps))
+    nfe_list = parse_nfe(nfe)
+    if nfe_list is not None and steps is not None:
+        raise BenchConfigError("--nfe and --steps are exclusive: --nfe N gives each sampler the steps "
+                               "that spend N network calls; give one of them")
+    cells = expand(parse_samplers(samplers), [parse_param(p) for p in params], parse_steps(steps),
+                   parse_spacings(spacing))
     seed_list = parse_seeds(seeds)
     specs = [parse_model(m, checkout_for(m, checkout)) for m in ([model] if isinstance(model, str) else model)]
     if not specs:
@@ -118,6 +128,16 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
         loaded.append(obj)
         infos[lab] = canonical(adapter.describe_model(obj) or {})
     upstream_text = upstream_log.getvalue()  # kept in memory until OUT is known
+    for adapter in adapters:  # an adapter without spacing= is refused here, before any sampling
+        for sp in dict.fromkeys(c.spacing for c in cells):
+            spacing_kwargs(adapter, sp)
+    if nfe_list is not None:
+        finals = {lab: int(getattr(a, "final_calls", 1)) for a, lab in zip(adapters, labels)}
+        if len(set(finals.values())) > 1:
+            raise BenchConfigError("--nfe: the models make different numbers of network calls outside "
+                                   f"their steps ({', '.join(f'{k}: {v}' for k, v in finals.items())}), so "
+                                   "one budget means different step counts; bench them in separate runs")
+        cells = cells_for_nfe(cells, nfe_list, next(iter(finals.values())))
     datasets = {infos[lab].get("dataset") or "qm9" for lab in labels}
     if dataset is None:
         if len(datasets) > 1:
@@ -154,7 +174,9 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
                 if store.is_done(ref, run_hash):
                     reused += 1
                     continue
-                todo[i].append({"ref": ref.as_dict(), "cell": {"sampler": c.sampler, "params": c.params, "steps": c.steps},
+                todo[i].append({"ref": ref.as_dict(),
+                                "cell": {"sampler": c.sampler, "params": c.params, "steps": c.steps,
+                                         "spacing": c.spacing},
                                 "run_hash": run_hash, "model": specs[i].as_dict(), "model_info": infos[plan.labels[i]],
                                 "out": str(store.root.resolve()), "batch_size": int(batch_size),
                                 "device": device, "threads": threads})
@@ -230,7 +252,8 @@ def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = Fal
                                        protocol=protocol, reference_smiles=reference, reference_id=ref_id,
                                        run_hash=run_hash, molecules=mols)
     rows = build_rows(plan, evaluated, labels, run_hash)
-    figures = draw_interpolation(rows, store.root, title=plan.dataset.upper())
+    figures = draw_interpolation(rows, store.root, title=plan.dataset.upper()) \
+        + draw_nfe(rows, store.root, title=plan.dataset.upper())
     n_data = max(plan.n_samples * len(plan.seeds), DATA_ROW_MOLECULES)
     data = training_sample_row(store, plan.dataset, n_data, protocol=protocol) if data_row else None
     rep = write_reports(store, plan, rows, run_hash=run_hash, protocol=protocol, figures=figures,

@@ -332,6 +332,10 @@ def describe_differences(old: Any, new: Any, prefix: str = "") -> list[str]:
             else:
                 out.extend(describe_differences(old[k], new[k], p))
         return out
+    if isinstance(old, list) and isinstance(new, list) and len(old) == len(new):
+        for i, (a, b) in enumerate(zip(old, new)):
+            out.extend(describe_differences(a, b, f"{prefix or 'config'}[{i}]"))
+        return out
     if canonical_json(old) != canonical_json(new):
         out.append(f"{prefix or 'config'}: was {canonical_json(old)}, now {canonical_json(new)}")
     return out

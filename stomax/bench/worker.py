@@ -2,7 +2,7 @@
 
 A task is a plain JSON-able dict (it crosses process and machine boundaries for Ray)::
 
-    {"ref": {row_key, seed, first_index, count}, "cell": {sampler, params, steps},
+    {"ref": {row_key, seed, first_index, count}, "cell": {sampler, params, steps, spacing},
      "run_hash": ..., "model": {adapter, path, checkout}, "model_info": {...},
      "out": "/abs/out/dir", "batch_size": 100, "device": "cpu"}
 """
@@ -15,7 +15,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .grid import Cell, canonical
+from .grid import DEFAULT_SPACING, BenchConfigError, Cell, canonical
 from .store import ARRAY_KEYS, BenchStoreError, ShardRef, Store, utcnow
 
 #: describe_model() keys that must agree between the driver and every worker
@@ -93,6 +93,39 @@ def check_arrays(out: Any, count: int, adapter_name: str) -> dict:
     return arrays
 
 
+def takes_spacing(adapter) -> bool:
+    """Whether ``adapter.sample_molecules`` takes ``spacing=`` (a named parameter or ``**kwargs``)."""
+    import inspect
+
+    try:
+        params = inspect.signature(adapter.sample_molecules).parameters.values()
+    except (TypeError, ValueError):  # pragma: no cover - a C callable: assume the contract
+        return True
+    return any(p.name == "spacing" or p.kind is p.VAR_KEYWORD for p in params)
+
+
+def spacing_kwargs(adapter, spacing: str) -> dict:
+    """``{"spacing": spacing}`` for an adapter that takes it, ``{}`` for one that samples on its
+    uniform grid only (and one clear error when such an adapter is asked for another spacing)."""
+    if takes_spacing(adapter):
+        return {"spacing": spacing}
+    if spacing != DEFAULT_SPACING:
+        raise BenchConfigError(f"adapter {adapter.name!r} samples on its uniform grid only (its "
+                               f"sample_molecules takes no spacing=); bench it with --spacing uniform")
+    return {}
+
+
+def chain_nfe(out: Any, adapter_name: str) -> int | None:
+    """The network calls per chain the adapter reports (``out["nfe"]``), or None if it does not."""
+    nfe = out.get("nfe") if isinstance(out, dict) else None
+    if nfe is None:
+        return None
+    if isinstance(nfe, bool) or not isinstance(nfe, (int, np.integer)) or int(nfe) < 1:
+        raise BenchStoreError(f"adapter {adapter_name!r}: sample_molecules returned nfe={nfe!r}, "
+                              "expected the network calls per chain as an int >= 1")
+    return int(nfe)
+
+
 def sample_shard(adapter, model, task: dict, *, progress: Callable[[int], None] | None = None
                  ) -> tuple[dict, dict]:
     """Sample the shard ``task`` describes with ``adapter`` / ``model``; returns ``(arrays,
@@ -109,14 +142,15 @@ def sample_shard(adapter, model, task: dict, *, progress: Callable[[int], None] 
                 f"this worker's model has {k}={info.get(k)!r} but the run was planned with "
                 f"{expected.get(k)!r}: every worker must load the same checkpoint")
     c = task["cell"]
-    cell = Cell(c["sampler"], c.get("params") or {}, c.get("steps"))
+    cell = Cell(c["sampler"], c.get("params") or {}, c.get("steps"), spacing=c.get("spacing") or DEFAULT_SPACING)
     sampler = cell.build_sampler(ref.seed)
     started, t0 = utcnow(), time.perf_counter()
     out = adapter.sample_molecules(model, ref.count, sampler, n_steps=cell.steps, seed=ref.seed,
                                    first_index=ref.first_index, batch_size=int(task["batch_size"]),
-                                   progress=progress)
+                                   progress=progress, **spacing_kwargs(adapter, cell.spacing))
     seconds = time.perf_counter() - t0
-    arrays = check_arrays(out, ref.count, adapter.name)
+    arrays = check_arrays(out, ref.count, adapter.name)  # the molecule arrays only: never "nfe"
+    nfe = chain_nfe(out, adapter.name)
     idx = range(ref.first_index, ref.first_index + ref.count)
     manifest = {
         "format": 1,
@@ -124,7 +158,7 @@ def sample_shard(adapter, model, task: dict, *, progress: Callable[[int], None] 
         "run_hash": task["run_hash"],
         "row_key": ref.row_key,
         "cell": {"key": cell.key(), "sampler": cell.sampler, "params": canonical(cell.params),
-                 "steps": cell.steps, "label": sampler.label() if hasattr(sampler, "label") else cell.sampler,
+                 "steps": cell.steps, "spacing": cell.spacing, "label": cell.label(),
                  "sampler_config": sampler.config() if hasattr(sampler, "config") else None},
         "model": task["model"],
         "model_info": info,
@@ -135,6 +169,7 @@ def sample_shard(adapter, model, task: dict, *, progress: Callable[[int], None] 
         "seed_rule": "per-molecule generator seeded with stomax.noise.molecule_seed(seed, index)",
         "molecule_seeds": [molecule_seed(ref.seed, i) for i in idx],
         "batch_size": int(task["batch_size"]),
+        **({} if nfe is None else {"nfe": nfe}),
         "executor": task.get("executor", "local"),
         "env": environment(task.get("device", "cpu")),
         "timing": {"started": started, "finished": utcnow(), "seconds": round(seconds, 4),
