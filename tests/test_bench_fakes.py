@@ -44,8 +44,9 @@ def templates():
     return out
 
 
-def jitter_scale(config: dict, n_steps) -> float:
-    """How sloppy this 'sampler' is: StoMax tidier than Markov, DDIM sloppier, fewer steps worse."""
+def jitter_scale(config: dict, n_steps, spacing: str = "uniform") -> float:
+    """How sloppy this 'sampler' is: StoMax tidier than Markov, DDIM sloppier, fewer steps worse,
+    other spacings a little tidier than uniform."""
     mean = config.get("mean", config.get("name"))
     base = {"stomax": 0.03, "markov": 0.07, "ddim": 0.12}.get(mean, 0.1)
     p = config.get("params", {})
@@ -54,7 +55,8 @@ def jitter_scale(config: dict, n_steps) -> float:
     if "p_double_prime" in p:
         base = 0.12 - 0.05 * float(p["p_double_prime"])
     steps = 50 if n_steps is None else int(n_steps)
-    return base * float(config.get("temperature", 1.0)) ** 0.5 * (50.0 / steps) ** 0.25
+    tidier = {"uniform": 1.0, "logsnr": 0.8, "karras": 0.6}[spacing]
+    return tidier * base * float(config.get("temperature", 1.0)) ** 0.5 * (50.0 / steps) ** 0.25
 
 
 class FakeAdapter(Adapter):
@@ -79,7 +81,7 @@ class FakeAdapter(Adapter):
     def sample_molecules(self, model, n_samples, sampler, *, n_steps=None, seed=0, first_index=0,
                          batch_size=100, progress=None, spacing="uniform"):
         delay = float(os.environ.get("STOMAX_FAKE_DELAY", "0") or 0)
-        scale = jitter_scale(sampler.config(), n_steps)
+        scale = jitter_scale(sampler.config(), n_steps, spacing)
         pos = np.zeros((n_samples, N_MAX, 3), np.float32)
         types = np.zeros((n_samples, N_MAX), np.int64)
         mask = np.zeros((n_samples, N_MAX), bool)
