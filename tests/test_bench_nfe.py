@@ -15,20 +15,11 @@ from stomax.bench.cli import bench_command
 from stomax.bench.grid import BenchConfigError, Cell, parse_nfe, parse_spacings
 from stomax.bench.worker import spacing_kwargs
 from stomax.hookspecs import hookimpl
-from stomax.plugins import get_plugin_manager, register
+from stomax.plugins import register
 
-from test_bench import FAKE, bench, cell_samples, results
+from test_bench import FAKE, _unregister_bench_plugins, bench, cell_samples, results  # noqa: F401 - autouse
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-
-
-@pytest.fixture(autouse=True)
-def _unregister_bench_plugins():
-    yield
-    pm = get_plugin_manager()
-    for name, plugin in list(pm.list_name_plugin()):
-        if name and name.startswith("bench-plugin:"):
-            pm.unregister(plugin)
 
 
 def manifests(out) -> list[dict]:
