@@ -66,10 +66,9 @@ def build_rows(plan: BenchPlan, evaluated: dict[str, dict], labels: dict[str, st
         for k in ("atom_stability", "mol_stability", "validity", "uniqueness", "valid_and_unique",
                   "novelty", "n_molecules", "n_atoms", "dataset", "protocol", "stomax_version"):
             row[k] = m.get(k)
-        nfe = ev.get("nfe")
-        row["nfe_computed"] = nfe is None and ev["n"] > 0
-        row["nfe"] = computed_nfe(plan.models[i].adapter, cell) if row["nfe_computed"] else nfe
-        row["nfe_computed"] = row["nfe_computed"] and row["nfe"] is not None
+        computed = computed_nfe(plan.models[i].adapter, cell) if ev.get("nfe") is None and ev["n"] else None
+        row["nfe"] = ev.get("nfe") if computed is None else computed
+        row["nfe_computed"] = computed is not None
         row["nfe_values"] = ev.get("nfe_values")
         row["std"] = ev.get("std") or {}
         row["per_seed"] = ev.get("per_seed") or {}
@@ -172,8 +171,8 @@ def markdown(rows: Sequence[dict], title: str, data: dict | None = None) -> str:
 def to_csv(rows: Sequence[dict]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["model", "sampler", "label", "params", "steps", "spacing", "nfe", "nfe_computed", "seeds", "n", "complete", *CSV_METRICS,
-                "dataset", "protocol", "stomax_version", "row_key"])
+    w.writerow(["model", "sampler", "label", "params", "steps", "spacing", "nfe", "nfe_computed", "seeds", "n",
+                "complete", *CSV_METRICS, "dataset", "protocol", "stomax_version", "row_key"])
     for r in rows:
         w.writerow([r["model"], r["sampler"], r["label"], canonical_json(r["params"]), steps_label(r["steps"]),
                     r.get("spacing") or DEFAULT_SPACING, "" if r.get("nfe") is None else r["nfe"],
