@@ -37,7 +37,7 @@ import torch
 from stomax import loop
 from stomax.adapter import Adapter, LoadedModel, PatchPoint
 from stomax.errors import AdapterError, PatchError, SamplerValueError
-from stomax.grid import lattice_grid
+from stomax.grid import check_spacing, lattice_grid, spaced_lattice_grid
 from stomax.buckets import buckets, unbucket
 from stomax.noise import PerMoleculeNoise, as_mask, draw_num_atoms
 
@@ -68,6 +68,7 @@ class _Run:
     ``k`` is at ``s = T-1-k``: the step never reads ``s`` off the device."""
 
     state: loop.ChainState
+    lattice: dict            # grid point -> its index in the descending grid of real steps
     calls: int = 0
 
 
@@ -111,6 +112,8 @@ class EDMAdapter(Adapter):
     options = {
         "n_steps": "number of reverse steps K on the model's 1/T lattice (default T; K dividing T "
                    "gives the exact strided grid)",
+        "spacing": "how the n_steps lattice points are spread: uniform (default), logsnr (uniform in "
+                   "log(alpha/sigma)) or karras (rho = 7); distinct lattice points, T and 0 kept",
         "bucket": "sample() runs the molecules of each atom count at their own size instead of padded "
                   "to the largest: true, false, or auto (default: true with rng='per_molecule', where "
                   "it changes nothing but round-off; false with rng='global', whose stream it would change)",
@@ -126,6 +129,8 @@ class EDMAdapter(Adapter):
         n = options.get("n_steps")
         if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
             raise SamplerValueError(f"option n_steps must be a whole number of steps >= 1, got {n!r}")
+        if options.get("spacing", "uniform") != "uniform":
+            check_spacing(options["spacing"])
         if options.get("bucket", "auto") not in (True, False, "auto"):
             raise SamplerValueError(f"option bucket must be true, false or auto, got {options['bucket']!r}")
         return options
@@ -193,10 +198,13 @@ class EDMAdapter(Adapter):
         if run is not None:
             j = T - 1 - run.calls
             run.calls += 1
-        if n_steps is None or int(n_steps) == T:
-            return s, t
-        grid = _lattice(T, int(n_steps))
-        if run is None:
+            grid = run.lattice
+            if len(grid) == T + 1:
+                return s, t
+        else:
+            if n_steps is None or int(n_steps) == T:
+                return s, t
+            grid = _lattice(T, int(n_steps))
             j = int(round(float(s.reshape(-1)[0]) * T))
         k = grid.get(j)
         if k is None or k == 0:
@@ -254,11 +262,34 @@ class EDMAdapter(Adapter):
         grid) validated once, before the first network call (one host read)."""
         T = int(model.T)
         n_steps = ap.options.get("n_steps")
-        grid = [p / T for p in lattice_grid(T, None if n_steps is None else int(n_steps))]
+        spacing = ap.options.get("spacing", "uniform")
+        if spacing == "uniform":
+            points = lattice_grid(T, None if n_steps is None else int(n_steps))
+        else:
+            lam = [float(np.log(mu) - np.log(sigma)) for mu, sigma in self.host_schedule(model, [k / T for k in range(T + 1)])]
+            points = spaced_lattice_grid(T, None if n_steps is None else int(n_steps), spacing, lam)
+        grid = [p / T for p in points]
         state = loop.ChainState(grid, check_every=ap.options.get("check_every", loop.CHECK_EVERY))
         chain = loop.Chain(model, ap.sampler, noise=None)
-        state.validated = loop.validate(chain, grid, [chain.coefficients_at(t) for t in grid])
-        return _Run(state)
+        state.host = self.host_schedule(model, grid)
+        state.validated = loop.validate(chain, grid, state.host)
+        return _Run(state, {p: i for i, p in enumerate(points)})
+
+    def host_schedule(self, model, times) -> list[tuple[float, float]]:
+        """``(alpha_t, sigma_t)`` at each model time on the host, from one copy of the gamma table
+        (EDM's ``PredefinedNoiseSchedule``, evaluated as the device does: float32 sigmoid, sqrt);
+        a learned schedule is evaluated through the ``schedule`` hook and copied once."""
+        table = getattr(getattr(model, "gamma", None), "gamma", None)
+        if not isinstance(table, torch.Tensor) or table.dim() != 1:
+            chain = loop.Chain(model, None, noise=None)
+            return loop.to_host([chain.coefficients_at(t) for t in times])
+        g = table.detach().cpu()
+        T = int(getattr(model.gamma, "timesteps", model.T))
+        out = []
+        for t in times:
+            gt = g[int(round(float(t) * T))]
+            out.append((float(torch.sqrt(torch.sigmoid(-gt))), float(torch.sqrt(torch.sigmoid(gt)))))
+        return out
 
     @contextlib.contextmanager
     def _running(self, model, ap):
@@ -273,7 +304,8 @@ class EDMAdapter(Adapter):
             stack.pop()
             if not stack:
                 del stacks[id(model)]
-        if ap.options.get("n_steps") is not None and run.calls != int(model.T):
+        ap.nfe = run.state.nfe + self.final_calls  # the chain's calls and upstream's t = 0 decode
+        if len(run.lattice) != int(model.T) + 1 and run.calls != int(model.T):
             raise AdapterError(f"stomax {self.name}: upstream sample() took {run.calls} steps, not the "
                                f"T={int(model.T)} its loop had when the patch was checked; the n_steps "
                                "grid cannot be placed (the upstream code changed)")
@@ -411,9 +443,11 @@ class EDMAdapter(Adapter):
 
     def sample_molecules(self, model, n_samples: int, sampler, *, n_steps: int | None = None,
                          seed: int = 0, first_index: int = 0, batch_size: int = 100,
-                         progress=None, rng: str = "per_molecule", bucket="auto") -> dict:
+                         progress=None, rng: str = "per_molecule", bucket="auto", spacing: str = "uniform") -> dict:
         """See :meth:`Adapter.sample_molecules`; ``bucket`` is the adapter option (each atom
-        count at its own size; ``auto``: with per-molecule noise)."""
+        count at its own size; ``auto``: with per-molecule noise); ``spacing`` the option of that
+        name (how ``n_steps`` lattice points are spread).  ``nfe`` in the result: network calls
+        of one chain, the t = 0 decode included."""
         import stomax
 
         model = self.loaded(model)
@@ -423,7 +457,8 @@ class EDMAdapter(Adapter):
         if rng == "global":
             torch.manual_seed(seed)
         pos, types, masks, charges = [], [], [], []
-        options = {"bucket": bucket, **({"n_steps": n_steps} if n_steps is not None else {})}
+        options = {"bucket": bucket, **({"n_steps": n_steps} if n_steps is not None else {}),
+                   **({"spacing": spacing} if spacing != "uniform" else {})}
         done = 0
         with stomax.use(model.module, sampler, rng=rng, seed=seed, options=options) as active:
             active.molecules_seen = first_index
@@ -443,8 +478,9 @@ class EDMAdapter(Adapter):
                 done += bs
                 if progress is not None:
                     progress(done)
+            nfe = getattr(active, "nfe", None)
         result = {"positions": np.concatenate(pos).astype(np.float32),
-                  "atom_types": np.concatenate(types), "node_mask": np.concatenate(masks)}
+                  "atom_types": np.concatenate(types), "node_mask": np.concatenate(masks), "nfe": nfe}
         if charges:
             result["charges"] = np.concatenate(charges)
         return result

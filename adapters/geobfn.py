@@ -91,8 +91,10 @@ def geobfn_forward(model, active, n_nodes, edge_index, sample_steps=None, edge_a
         first_step=bfn.first_step_rule(options))
     theta_traj = []
     x = torch.zeros((n_nodes, sum(WIDTHS))).to(device)
-    x = loop.sample(chain, x, grid, callback=lambda info: theta_traj.append(
+    state = loop.ChainState()
+    x = loop.sample(chain, x, grid, state=state, callback=lambda info: theta_traj.append(
         (info.prediction.x0[:, :3], info.prediction.x0[:, 3:])))
+    active.nfe = state.nfe + ADAPTER.final_calls  # the final t = 1 call below
     mu_pos, mu_charge = _clamp(x[:, :3]).contiguous(), _clamp(x[:, 3:]).contiguous()
     mu_pos_final, k_hat_final = model.interdependency_modeling(
         time=torch.ones((n_nodes, 1)).to(device), mu_charge_t=mu_charge, mu_pos_t=mu_pos,
@@ -271,8 +273,9 @@ class GeoBFNAdapter(Adapter):
 
     def sample_molecules(self, model, n_samples: int, sampler, *, n_steps=None, seed: int = 0,
                          first_index: int = 0, batch_size: int = 100, progress=None,
-                         rng: str = "per_molecule") -> dict:
-        """Sample with GeoBFN's own ``forward`` patched with ``sampler``.  Atom counts come from
+                         rng: str = "per_molecule", spacing: str = "uniform") -> dict:
+        """Sample with GeoBFN's own ``forward`` patched with ``sampler`` (``spacing``: the
+        option of that name).  Atom counts come from
         the config's ``n_node_histogram``, drawn per molecule from ``(seed, index)``; positions
         are scaled by the dataset's ``pos`` normaliser (2.0 on QM9); charges are decoded to atom
         types by the nearest anchor ``(2 Z - 1) / max(Z) - 1`` as GeoBFN's ``charge_decode``."""
@@ -294,7 +297,8 @@ class GeoBFNAdapter(Adapter):
         net = model.module
         if rng == "global":
             torch.manual_seed(seed)
-        with stomax.use(net, sampler, rng=rng, seed=seed) as active, torch.no_grad():
+        options = {"spacing": spacing} if spacing != "uniform" else {}
+        with stomax.use(net, sampler, rng=rng, seed=seed, options=options) as active, torch.no_grad():
             for start in range(0, n_samples, batch_size):
                 sizes = [int(n) for n in counts[start:start + batch_size]]
                 seg = torch.repeat_interleave(torch.arange(len(sizes)), torch.tensor(sizes)).to(net.device)
@@ -307,6 +311,7 @@ class GeoBFNAdapter(Adapter):
                               atom_types=kinds, charges=atomic_nb[kinds])
                 if progress is not None:
                     progress(start + len(sizes))
+            out["nfe"] = getattr(active, "nfe", None)
         return out
 
 

@@ -194,7 +194,10 @@ def unigem_bfn_loop(model, active, n_samples, n_nodes, node_mask, edge_mask, con
         else:
             theta_traj.append((info.x if flavour == "optimal_sampling" else x0, aux))
 
-    x = loop.sample(chain, torch.zeros((int(segment_ids.numel()), sum(widths))).to(dev), grid, callback=record)
+    state = loop.ChainState()
+    x = loop.sample(chain, torch.zeros((int(segment_ids.numel()), sum(widths))).to(dev), grid, callback=record,
+                    state=state)
+    active.nfe = state.nfe + 1  # the final call below
     mu_pos, charge = _padded(x, ctx)
     mu_pos, charge = (torch.clamp(v, min=-bfn.CLAMP, max=bfn.CLAMP) for v in (mu_pos, charge))
     t_net, g_coord, g_charge = _t_net(model, grid[-2], n_samples, dev)
@@ -244,7 +247,7 @@ def patch_points(adapter, target) -> list[PatchPoint]:
 
 def sample_molecules(adapter, model, n_samples: int, sampler, *, n_steps=None, seed: int = 0,
                      first_index: int = 0, batch_size: int = 100, progress=None,
-                     rng: str = "per_molecule") -> dict:
+                     rng: str = "per_molecule", spacing: str = "uniform") -> dict:
     """``UniGEMAdapter.sample_molecules`` for BFN models (``args.bfn_schedule``): calls the
     patched ``sample_bfn`` directly (all molecules of every batch are kept -- UniGEM's own BFN
     eval loop drops the last one of each batch).  Atom types: the head's final prediction
@@ -259,7 +262,9 @@ def sample_molecules(adapter, model, n_samples: int, sampler, *, n_steps=None, s
         torch.manual_seed(seed)
     pos, types, masks = [], [], []
     done = 0
-    with stomax.use(model.module, sampler, rng=rng, seed=seed) as active:
+    dev = next(model.module.parameters()).device
+    options = {"spacing": spacing} if spacing != "uniform" else {}
+    with stomax.use(model.module, sampler, rng=rng, seed=seed, options=options) as active:
         active.molecules_seen = first_index
         while done < n_samples:
             bs = min(batch_size, n_samples - done)
@@ -269,9 +274,9 @@ def sample_molecules(adapter, model, n_samples: int, sampler, *, n_steps=None, s
                 node_mask[k, :n] = 1
             edge_mask = node_mask.unsqueeze(1) * node_mask.unsqueeze(2)
             edge_mask *= ~torch.eye(max_n, dtype=torch.bool).unsqueeze(0)
-            edge_mask = edge_mask.view(bs * max_n * max_n, 1)
+            edge_mask = edge_mask.view(bs * max_n * max_n, 1).to(dev)
             node_mask = node_mask.unsqueeze(2)
-            traj, seg = model.module.sample_bfn(bs, max_n, node_mask, edge_mask, None, sample_steps=steps)
+            traj, seg = model.module.sample_bfn(bs, max_n, node_mask.to(dev), edge_mask, None, sample_steps=steps)
             x, h = traj[-1]
             t = h.argmax(1) if h.shape[-1] > 1 else (h[:, :1].cpu() - anchors).abs().argmin(dim=-1)
             mask_b = node_mask.squeeze(2).bool()
@@ -286,4 +291,4 @@ def sample_molecules(adapter, model, n_samples: int, sampler, *, n_steps=None, s
             if progress is not None:
                 progress(done)
     return {"positions": np.concatenate(pos).astype(np.float32), "atom_types": np.concatenate(types),
-            "node_mask": np.concatenate(masks)}
+            "node_mask": np.concatenate(masks), "nfe": getattr(active, "nfe", None)}

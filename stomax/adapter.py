@@ -61,6 +61,9 @@ class Adapter:
     #: short name used on the command line (``--repo NAME``) and in ``stomax adapters``
     name: str = ""
     summary: str = ""
+    #: network calls a chain makes outside its steps (the final decode: EDM's t = 0 call, a
+    #: BFN's final t = 1 call), counted in a chain's NFE
+    final_calls: int = 1
     #: dotted module, relative to the checkout root, holding the class to patch
     module: str = ""
     #: that module's file, relative to the checkout root

@@ -42,7 +42,7 @@ from typing import Callable, Sequence
 import torch
 
 from stomax.errors import SamplerValueError, StomaxWarning
-from stomax.grid import check_snr_increasing
+from stomax.grid import check_snr_increasing, check_spacing, spaced_times
 from stomax.samplers import Coefficients, Sampler, make_markov
 
 #: adapter options shared by the BFN adapters (``use(..., options={...})`` / ``--param``)
@@ -53,6 +53,8 @@ BFN_OPTIONS = {
     "clamp_sender": "clamp the coordinate sender sample to +-10 as native does (default: only for "
                     "sampler 'default')",
     "grid": "explicit BFN time grid 0 = t_0 < ... < t_n = 1 (default: uniform, sample_steps steps)",
+    "spacing": "how sample_steps steps are spread: uniform (default), logsnr or karras in the coordinates' "
+               "lambda = log(mu/sigma); the first step out of the prior (lambda = -inf) stays [0, 1/n]",
 }
 
 FIRST_STEP_CHOICES = ("posterior", "family")
@@ -67,6 +69,8 @@ def check_options(options: dict) -> dict:
         raise SamplerValueError(f"option clamp_sender must be true or false, got {options['clamp_sender']!r}")
     if options.get("grid") is not None:
         check_bfn_grid(options["grid"], ())
+    if options.get("spacing", "uniform") != "uniform":
+        check_spacing(options["spacing"])
     return options
 #: native BFN code clamps input means (and the coordinate sender sample) to +-CLAMP
 CLAMP = 10.0
@@ -146,10 +150,20 @@ def check_bfn_grid(grid: Sequence[float], sigma1s: Sequence[float]) -> list[floa
 
 
 def bfn_grid(options: dict, sample_steps: int, sigma1s: Sequence[float]) -> list[float]:
-    """The grid of a patched BFN loop: option ``grid``, else ``sample_steps`` uniform steps."""
+    """The grid of a patched BFN loop: option ``grid``, else ``sample_steps`` steps spread by
+    option ``spacing`` (uniform; logsnr / karras in the coordinates' lambda after a first
+    step ``[0, 1/n]`` out of the prior, where lambda is -inf)."""
     if options.get("grid") is not None:
         return check_bfn_grid(options["grid"], sigma1s)
-    return uniform_grid(sample_steps)
+    spacing = options.get("spacing", "uniform")
+    if spacing == "uniform" or int(sample_steps) < 2:
+        return uniform_grid(sample_steps)
+    n, s1 = int(sample_steps), float(sigma1s[0])
+
+    def lam(t):
+        mu, sigma = bfn_schedule(t, s1)
+        return math.log(mu) - math.log(sigma)
+    return check_bfn_grid([0.0] + spaced_times(n - 1, spacing, lam, 1.0 / n, 1.0), sigma1s)
 
 
 def refuse_edm_variance(sampler: Sampler) -> None:

@@ -20,6 +20,7 @@ name                gamma                                           paper settin
 ``stomax``          ``0``                                           maximally stochastic
 ``p_prime``         ``p' * gamma_markov``                           StoMax <-> Markov
 ``p_double_prime``  ``p'' gamma_markov + (1 - p'') sigma_s``        Markov <-> DDIM
+``tau``             ``sigma_s (gamma_markov / sigma_s)^(tau^2)``    SA-Solver: DDIM .. StoMax
 ==================  ==============================================  =======================
 
 Variance rules (``var``), all multiplied by a temperature factor:
@@ -131,6 +132,27 @@ def gamma_p_double_prime(p_double_prime: float) -> Callable[..., torch.Tensor]:
     def rule(mu_t, sigma_t, mu_s, sigma_s):
         g_m = gamma_markov(mu_t, sigma_t, mu_s, sigma_s)
         return p_double_prime * g_m + (1.0 - p_double_prime) * _t(sigma_s)
+
+    return rule
+
+
+def gamma_tau(tau: float) -> Callable[..., torch.Tensor]:
+    """SA-Solver's stochasticity axis (Xue et al. 2023, Prop. 4.1) as a mean rule:
+    ``sigma_s (gamma_markov / sigma_s)^(tau^2)`` = ``sigma_s exp(-tau^2 h)`` with ``h = lambda_s -
+    lambda_t``, ``lambda = log(mu / sigma)``; with the ``posterior`` variance this is the
+    first-order SA-Solver step.  ``tau = 0`` is DDIM, ``tau = 1`` Markov (DDPM), ``tau -> inf``
+    StoMax's mean (gamma -> 0), there with the posterior variance ``sigma_s^2`` (not StoMax's
+    ``sde`` variance)."""
+    tau2 = float(tau) ** 2
+
+    def rule(mu_t, sigma_t, mu_s, sigma_s):
+        s = _t(sigma_s)
+        if tau2 == 0.0:
+            return gamma_ddim(mu_t, sigma_t, mu_s, sigma_s)
+        if tau2 == 1.0:
+            return gamma_markov(mu_t, sigma_t, mu_s, sigma_s)
+        ratio = gamma_markov(mu_t, sigma_t, mu_s, sigma_s) / torch.where(s == 0, torch.ones_like(s), s)
+        return torch.where(s == 0, torch.zeros_like(ratio), s * ratio.clamp(min=0.0) ** tau2)
 
     return rule
 

@@ -68,3 +68,71 @@ def check_snr_increasing(mu: Sequence[float] | torch.Tensor, sigma: Sequence[flo
         raise SamplerValueError(
             f"the signal-to-noise ratio mu/sigma must strictly increase step by step{where}: "
             f"{snr[i].item():.6g} -> {snr[i + 1].item():.6g}. Is the grid reversed or repeated?")
+
+
+# ------------------------------------------------------------------------- step spacing
+
+#: how a grid of n steps is spread: evenly in model time, in lambda = log(mu/sigma), or Karras
+#: et al.'s rho = 7 spacing in sigma/mu (dense near the data)
+SPACINGS = ("uniform", "logsnr", "karras")
+KARRAS_RHO = 7.0
+
+
+def check_spacing(spacing) -> str:
+    if spacing not in SPACINGS:
+        raise SamplerValueError(f"spacing must be one of {', '.join(SPACINGS)}, got {spacing!r}")
+    return spacing
+
+
+def _targets(lam_start: float, lam_end: float, n: int, spacing: str) -> np.ndarray:
+    """``n + 1`` lambda values from ``lam_start`` (noisiest) to ``lam_end``."""
+    if spacing == "logsnr":
+        return np.linspace(lam_start, lam_end, n + 1)
+    # karras: sigma~ = exp(-lambda), evenly spaced in sigma~^(1/rho)
+    hi, lo = np.exp(-lam_start) ** (1 / KARRAS_RHO), np.exp(-lam_end) ** (1 / KARRAS_RHO)
+    return -KARRAS_RHO * np.log(hi + np.linspace(0.0, 1.0, n + 1) * (lo - hi))
+
+
+def spaced_lattice_grid(T: int, n_steps: int | None, spacing: str, lam) -> list[int]:
+    """``lattice_grid`` with another ``spacing``: ``lam[k]`` is lambda at lattice point ``k``
+    (k = 0..T, decreasing in k).  The points are the lattice points nearest the spacing's
+    lambda targets, made distinct (a point already taken moves to the next free one on the way
+    to the data), from ``T`` to ``0``."""
+    check_spacing(spacing)
+    if spacing == "uniform":
+        return lattice_grid(T, n_steps)
+    pts = lattice_grid(T, n_steps)  # checks n_steps against T
+    n = len(pts) - 1
+    lam = np.asarray(lam, dtype=np.float64)
+    if lam.shape != (T + 1,) or not np.all(np.isfinite(lam)) or not np.all(np.diff(lam) < 0):
+        raise SamplerValueError("spaced grids need lambda = log(mu/sigma) finite and decreasing in t on the lattice")
+    targets = _targets(lam[T], lam[0], n, spacing)
+    order = np.argsort(lam)  # increasing lambda <-> decreasing k
+    ks = np.interp(targets, lam[order], np.arange(T + 1)[order])
+    out = [T]
+    for i, k in enumerate(np.round(ks[1:-1]).astype(int), start=1):
+        k = min(int(k), out[-1] - 1)          # strictly below the previous point
+        k = max(k, n - i)                      # leave room for the points still to come
+        out.append(k)
+    out.append(0)
+    return out
+
+
+def spaced_times(n_steps: int, spacing: str, lam_of, t_first: float, t_last: float) -> list[float]:
+    """Model times ``[t_first, ..., t_last]`` (``n_steps`` steps) for a continuous schedule whose
+    ``lam_of(t)`` is monotone between them, spread by ``spacing`` (uniform in t, logsnr, karras);
+    the ends are kept exactly."""
+    check_spacing(spacing)
+    n = int(n_steps)
+    ts = np.linspace(t_first, t_last, n + 1)
+    if spacing == "uniform":
+        return [float(v) for v in ts]
+    fine = np.linspace(t_first, t_last, 20001)
+    lam = np.array([lam_of(float(v)) for v in fine])
+    if not np.all(np.isfinite(lam)) or not (np.all(np.diff(lam) > 0) or np.all(np.diff(lam) < 0)):
+        raise SamplerValueError("spaced grids need lambda = log(mu/sigma) finite and monotone along the grid")
+    targets = _targets(lam[0], lam[-1], n, spacing)
+    order = np.argsort(lam)
+    out = np.interp(targets, lam[order], fine[order])
+    out[0], out[-1] = t_first, t_last
+    return [float(v) for v in out]

@@ -11,7 +11,7 @@ embedded model, GeoBFN and UniGEM(BFN), and the patched per-step method of EDM /
 ``schedule(model, t)``
     *Adapters.*  ``(mu_t, sigma_t)`` of ``model``'s noise schedule at time ``t`` (floats, or
     tensors broadcastable against ``x_t``).
-``step(state, eps_hat, coeffs, noise, sampler, history)``
+``step(state, eps_hat, coeffs, noise, sampler, history, denoise)``
     *Sampler plugins.*  One reverse step: a :class:`stomax.samplers.StepOutput` with ``x_s`` and
     ``x0_hat``.  ``state`` is a :class:`stomax.loop.StepState`, ``coeffs`` a
     :class:`stomax.samplers.Coefficients`, ``noise`` a tensor shaped like ``x_t`` (already masked
@@ -68,8 +68,12 @@ def schedule(model, t):
 
 
 @hookspec(firstresult=True)
-def step(state, eps_hat, coeffs, noise, sampler, history):
+def step(state, eps_hat, coeffs, noise, sampler, history, denoise):
     """A :class:`stomax.samplers.StepOutput` (``x_s``, ``x0_hat``); ``None`` if ``sampler`` is
     not yours.  ``history``: the chain's :class:`stomax.loop.ChainState` (``None`` for a step
-    called on its own); when ``history.validated`` the loop has checked every step's values
-    and watches finiteness, so the step need not read the device."""
+    called on its own): the step index ``i``, the schedule on the host at every grid point
+    (``host``), the earlier steps (``records``: model time, ``lambda``, ``x_t``, ``x0_hat``,
+    noise); when ``history.validated`` the loop has checked every step's values and watches
+    finiteness, so the step need not read the device.  ``denoise(x, t, coeffs)``: one more
+    network call (``predict_eps`` through the hooks, counted in ``history.nfe``) returning the
+    clean prediction ``x0_hat`` at ``x``, time ``t`` with schedule values ``coeffs = (mu, sigma)``."""

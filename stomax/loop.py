@@ -35,8 +35,11 @@ from .noise import as_mask, remove_mean
 from .plugins import hooks
 from .samplers import Coefficients, Sampler, StepOutput
 
-__all__ = ["Prediction", "StepState", "Chain", "ChainState", "StepInfo", "masked_projection", "step",
-           "sample", "validate", "eps_from_x0", "CHECK_EVERY"]
+__all__ = ["Prediction", "StepState", "Chain", "ChainState", "Record", "StepInfo", "masked_projection",
+           "step", "sample", "validate", "eps_from_x0", "to_host", "CHECK_EVERY", "KEEP_RECORDS"]
+
+#: steps a chain remembers for multistep solvers (SA-Solver's order 3 needs 2 earlier ones)
+KEEP_RECORDS = 3
 
 #: default number of steps between two reads of a chain's finiteness flag
 CHECK_EVERY = 50
@@ -75,11 +78,25 @@ class StepInfo:
     x: torch.Tensor  # the new state (``output.x_s`` after ``chain.project``)
 
 
+@dataclass(frozen=True)
+class Record:
+    """One step a chain took, as a multistep solver needs it: the model time ``t``, its schedule
+    values on the host ``(mu, sigma)``, the state the step started from, its ``x0_hat`` and the
+    noise it drew."""
+
+    t: Any
+    host: tuple | None
+    x_t: torch.Tensor
+    x0_hat: torch.Tensor | None
+    noise: torch.Tensor | None
+
+
 class ChainState:
     """What the loop keeps for one reverse chain (one per :func:`sample` run; for a patched
     EDM / UniGEM, one per upstream ``sample()`` call): the grid and its schedule values on the
-    host, the step index, the number of network calls, whether the grid was validated, and the
-    finiteness flags -- 0-dim device tensors, read only by :meth:`check`.
+    host, the step index, the number of network calls, whether the grid was validated, the last
+    few steps (:class:`Record`, for multistep solvers) and the finiteness flags -- 0-dim device
+    tensors, read only by :meth:`check`.
 
     ``check_every``: steps between two reads of the flags (a diverged chain stops early); the
     last step is always checked.
@@ -93,6 +110,8 @@ class ChainState:
         self.i = 0            # steps taken
         self.nfe = 0          # network calls made through the loop
         self.validated = False
+        self.host = None      # (mu, sigma) at every grid point, on the host (floats or CPU tensors)
+        self.records: list[Record] = []  # the last few steps (newest last), for multistep solvers
         self._bad = None      # any non-finite eps_hat or x_s so far (device bool: True = wrong)
         self._eps_bad = None  # any non-finite eps_hat so far
         self._n_ok = None     # steps taken before the first non-finite one (device int64)
@@ -201,6 +220,36 @@ def _on(c: tuple, like: torch.Tensor) -> tuple:
                  if isinstance(v, torch.Tensor) and v.dim() and v.device != like.device else v for v in c)
 
 
+def to_host(values: Sequence[tuple]) -> list[tuple]:
+    """Schedule values (one ``(mu, sigma)`` per grid point) with every device tensor copied to
+    the host in one go: one-element tensors become floats, others float64 CPU tensors."""
+    dev = [v for pair in values for v in pair if isinstance(v, torch.Tensor) and v.device.type != "cpu"]
+    flat = iter(torch.cat([v.detach().reshape(-1).double() for v in dev]).cpu().tolist()) if dev else None
+
+    def host(v):
+        if not isinstance(v, torch.Tensor):
+            return float(v)
+        if v.device.type != "cpu":
+            vals = [next(flat) for _ in range(v.numel())]
+            return vals[0] if v.numel() == 1 else torch.tensor(vals, dtype=torch.float64).reshape(v.shape)
+        return float(v) if v.numel() == 1 else v.detach().double()
+    return [tuple(host(v) for v in pair) for pair in values]
+
+
+def _denoiser(chain: Chain, state: ChainState | None):
+    """``denoise(x, t, coeffs)`` for the ``step`` hook: one more network call through the hooks
+    (counted), returning ``x0_hat`` at ``x`` (``coeffs``: ``(mu, sigma)`` at ``t``)."""
+    def denoise(x: torch.Tensor, t, coeffs: tuple) -> torch.Tensor:
+        if chain.before_step is not None:
+            x = chain.before_step(x)
+        pred = _prediction(chain, x, t, state)
+        if pred.x0 is not None:
+            return pred.x0
+        mu, sigma = coeffs
+        return (x - sigma * pred.eps) / mu
+    return denoise
+
+
 def validate(chain: Chain, grid: Sequence, at: Sequence[tuple], first_sampler=None) -> bool:
     """Check every step of ``grid`` (schedule values ``at``, one ``(mu, sigma)`` per point) for
     ``chain.sampler`` -- finite, non-negative values, an SNR that increases, a legal gamma and
@@ -249,7 +298,7 @@ def step(chain: Chain, x_t: torch.Tensor, t, s, *, at_t: tuple | None = None, at
         z = chain.shape_noise(z, pred.x0, host or coeffs, sampler)
     try:
         out = hooks().step(state=StepState(x_t, pred.x0, t, s), eps_hat=eps, coeffs=coeffs, noise=z,
-                           sampler=sampler, history=state)
+                           sampler=sampler, history=state, denoise=_denoiser(chain, state))
     except NonFiniteError as exc:
         raise NonFiniteError(_diverged(str(exc), t, eps if not all_finite(eps) else x_t)) from None
     if out is None:
@@ -260,6 +309,9 @@ def step(chain: Chain, x_t: torch.Tensor, t, s, *, at_t: tuple | None = None, at
             raise NonFiniteError(_diverged(f"sampler {sampler.label()} produced a non-finite x_s", t, x_s))
         return x_s, pred, out
     state.watch(eps, x_s)
+    host_t = state.host[state.i] if state.host is not None and state.i < len(state.host) else None
+    state.records = state.records[-(KEEP_RECORDS - 1):] + [
+        Record(t, host_t, out.x_t if out.x_t is not None else x_t, out.x0_hat, z)]
     state.i += 1
     if state.due():
         state.check(x_s, sampler)
@@ -298,6 +350,7 @@ def sample(chain: Chain, x: torch.Tensor, grid: Sequence, *,
     if chain.first_step is not None and len(grid) > 1:
         first = chain.first_step(chain.sampler, Coefficients(*host[0], *host[1]))
     state.validated = validate(chain, grid, host, first)
+    state.host = to_host(host)
     at = [_on(c, x) for c in host]
     for i, (t, s) in enumerate(zip(grid[:-1], grid[1:])):
         sampler = first if i == 0 and first is not None else chain.sampler

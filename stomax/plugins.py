@@ -133,9 +133,11 @@ def get_plugin_manager(*groups: str, reload: bool = False) -> pluggy.PluginManag
             if group == hookspecs.SAMPLER_GROUP:
                 # a source tree that was never pip-installed still has the built-in samplers
                 from . import samplers as builtin
+                from . import solvers
 
-                if not pm.is_registered(builtin):
-                    register_object(pm, builtin, "samplers")
+                for name, module in (("samplers", builtin), ("solvers", solvers)):
+                    if not pm.is_registered(module):
+                        register_object(pm, module, name)
             _load_env_plugins(pm)
         return pm
 

@@ -41,6 +41,9 @@ class StepOutput:
 
     x_s: torch.Tensor
     x0_hat: torch.Tensor
+    #: the state the step actually started from, where the step corrected its input (SA-Solver's
+    #: corrector); ``None``: the input itself
+    x_t: torch.Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -244,7 +247,7 @@ class Sampler:
         return hash(repr(sorted(self.config().items(), key=str)))
 
 
-_DEFAULT_VAR = {"default": "posterior"}
+_DEFAULT_VAR = {"default": "posterior", "dpmpp_2m_sde": "posterior", "sa_solver": "posterior"}
 
 
 class ChannelSplit:

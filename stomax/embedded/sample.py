@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Callable, Sequence
 import numpy as np
 import torch
 
+from stomax import loop
 from stomax.errors import SamplerValueError
 
 from .layout import MAX_N_NODES, NORM_CHARGE, NORM_ONEHOT, NORM_X, n_nodes_distribution
@@ -35,11 +36,14 @@ def draw_num_atoms(seed: int, indices: Sequence[int]) -> np.ndarray:
     return draw(*n_nodes_distribution(), seed, indices)
 
 
-def make_grid(T: int, n_steps: int | None = None, grid=None) -> list[int]:
-    """Descending integer timesteps from T to 0 on the 1/T lattice."""
-    from stomax.grid import check_grid, lattice_grid
+def make_grid(T: int, n_steps: int | None = None, grid=None, spacing: str = "uniform",
+              schedule=None) -> list[int]:
+    """Descending integer timesteps from T to 0 on the 1/T lattice; ``spacing`` (``uniform``,
+    ``logsnr``, ``karras``) spreads ``n_steps`` of them by ``schedule``'s lambda."""
+    from stomax.grid import check_grid, spaced_lattice_grid
     if grid is None:
-        return lattice_grid(T, n_steps)
+        lam = None if spacing == "uniform" else np.log(schedule.mu) - np.log(schedule.sigma)
+        return spaced_lattice_grid(T, n_steps, spacing, lam)
     g = list(grid)
     if g and all(isinstance(v, float) for v in g) and max(g) <= 1.0:
         k = [round(v * T) for v in g]
@@ -71,7 +75,6 @@ def _sample_batch(model: EmbeddedModel, n: int, indices, grid, sampler, seed, pr
     ``start(noise)`` maps the first per-molecule noise draw to the starting state (default: the
     noise itself, the prior at t = T; a partial chain passes ``lambda e: mu_t0 z0 + sigma_t0 e``).
     ``state``: the :class:`stomax.loop.ChainState` to run with (its ``nfe`` counts the decode)."""
-    from stomax import loop
     from stomax.noise import PerMoleculeNoise, remove_mean
 
     B, device = len(indices), model.device
@@ -105,7 +108,7 @@ def _sample_batch(model: EmbeddedModel, n: int, indices, grid, sampler, seed, pr
 
 
 def sample(model: EmbeddedModel, n_samples: int, sampler="default", *, n_steps: int | None = None,
-           grid=None, seed: int = 0, first_index: int = 0, batch_size: int = 100,
+           grid=None, spacing: str = "uniform", seed: int = 0, first_index: int = 0, batch_size: int = 100,
            num_atoms: Sequence[int] | None = None, max_n_nodes: int = MAX_N_NODES,
            progress: Callable[[int], None] | None = None) -> dict:
     """Sample ``n_samples`` molecules; molecule ``k`` is global molecule ``first_index + k``.
@@ -115,14 +118,17 @@ def sample(model: EmbeddedModel, n_samples: int, sampler="default", *, n_steps: 
     ``seed`` (the sampler's ``rng`` setting is not used: this model has no upstream RNG order).
     Returns numpy ``positions`` (M, max_n_nodes, 3) float32 Angstrom, ``atom_types`` (M, N) int64
     (H, C, N, O, F = 0..4), ``node_mask`` (M, N) bool, ``charges`` (M, N) int64 (decoded charge
-    channel), ``num_atoms`` (M,).  ``progress(k)`` is called with the number of molecules done.
+    channel), ``num_atoms`` (M,), and ``nfe``: the network calls of one chain (its steps and the
+    t = 0 decode).  ``spacing``: how ``n_steps`` lattice points are spread (``uniform``,
+    ``logsnr``, ``karras``; :func:`stomax.grid.spaced_lattice_grid`).  ``progress(k)`` is called
+    with the number of molecules done.
     """
     sampler = _as_sampler(sampler)
     if n_steps is not None and (isinstance(n_steps, bool) or not isinstance(n_steps, numbers.Integral)
                                 or n_steps < 1):
         raise SamplerValueError(f"n_steps must be a whole number of steps >= 1 (or None for the "
                                 f"native {model.T}), got {n_steps!r}")
-    grid = make_grid(model.T, n_steps, grid)
+    grid = make_grid(model.T, n_steps, grid, spacing, model.schedule)
     indices = np.arange(first_index, first_index + n_samples, dtype=np.int64)
     if num_atoms is None:
         num_atoms = draw_num_atoms(seed, indices)
@@ -134,12 +140,14 @@ def sample(model: EmbeddedModel, n_samples: int, sampler="default", *, n_steps: 
     atom_types = np.zeros((n_samples, N), dtype=np.int64)
     charges = np.zeros((n_samples, N), dtype=np.int64)
     node_mask = np.zeros((n_samples, N), dtype=bool)
-    done = 0
+    done, nfe = 0, 0
     for n in np.unique(num_atoms):
         rows = np.nonzero(num_atoms == n)[0]
         for b in range(0, len(rows), batch_size):
             r = rows[b:b + batch_size]
-            p, ty, ch = _sample_batch(model, int(n), indices[r].tolist(), grid, sampler, seed)
+            state = loop.ChainState()
+            p, ty, ch = _sample_batch(model, int(n), indices[r].tolist(), grid, sampler, seed, state=state)
+            nfe = state.nfe
             positions[r, :n] = p
             atom_types[r, :n] = ty
             charges[r, :n] = ch
@@ -148,4 +156,4 @@ def sample(model: EmbeddedModel, n_samples: int, sampler="default", *, n_steps: 
             if progress is not None:
                 progress(done)
     return dict(positions=positions, atom_types=atom_types, node_mask=node_mask,
-                charges=charges, num_atoms=num_atoms)
+                charges=charges, num_atoms=num_atoms, nfe=nfe)
