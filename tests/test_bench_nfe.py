@@ -64,6 +64,49 @@ def test_nfe_gives_each_sampler_its_steps_and_the_table_an_nfe_column(tmp_path):
             assert set(z.files) <= {"positions", "atom_types", "node_mask", "charges"}
 
 
+def test_nfe_with_the_few_step_solvers(tmp_path):
+    """The issue's command: every solver at each budget; heun takes about half the steps."""
+    out = tmp_path / "run"
+    res = bench("--samplers", "default,stomax,dpmpp_2m,dpmpp_2m_sde,sa_solver,heun", "--nfe", "10,20",
+                "--n-samples", 3, "--out", out)
+    got = {(r["label"], r["nfe_target"]): (r["steps"], r["nfe"]) for r in results(out)["rows"]}
+    one_call = ("default", "stomax", "dpmpp_2m", "dpmpp_2m_sde(eta=1.0)", "sa_solver(order=2,tau=1.0)")
+    assert got == {**{(lab, n): (n - 1, n) for lab in one_call for n in (10, 20)},
+                   ("heun", 10): (5, 10), ("heun", 20): (10, 20)}  # 2 calls a step, Euler on the last
+    assert "| heun | 5 | 10 |" in res.output and "| sa_solver(order=2,tau=1.0) | 19 | 20 |" in res.output
+    assert png_size(out / "nfe.png")[0] > 800
+
+
+def test_embedded_model_counts_its_network_calls_and_takes_the_spacing(tmp_path):
+    """Through the embedded model's real chain: the NFE in the manifest is the loop's count, and a
+    spacing changes the samples while uniform leaves the existing samplers' samples as they were."""
+    import stomax
+    from stomax.plugins import get_adapter
+
+    def run(out, *extra):
+        res = CliRunner().invoke(bench_command, ["--model", "embedded", "--n-samples", 2, "--no-progress",
+                                                 "--no-data-row", "--no-molecules", "--out", str(out),
+                                                 *map(str, extra)])
+        assert res.exit_code == 0, res.output + repr(res.exception)
+        return res
+
+    run(tmp_path / "nfe", "--samplers", "dpmpp_2m,heun", "--nfe", 6)
+    rows = {r["label"]: r for r in results(tmp_path / "nfe")["rows"]}
+    assert (rows["dpmpp_2m"]["steps"], rows["heun"]["steps"]) == (5, 3)
+    assert all(r["nfe"] == 6 and not r["nfe_computed"] for r in rows.values())
+    assert sorted(m["nfe"] for m in manifests(tmp_path / "nfe")) == [6, 6]
+    run(tmp_path / "uni", "--samplers", "stomax", "--steps", 4)
+    run(tmp_path / "log", "--samplers", "stomax", "--steps", 4, "--spacing", "logsnr")
+    (uni,), (log,) = cell_samples(tmp_path / "uni").values(), cell_samples(tmp_path / "log").values()
+    assert not np.array_equal(uni["positions"], log["positions"])
+    # the bench (which passes spacing="uniform") gives the samples of the adapter's own call without it
+    adapter = get_adapter("embedded")
+    direct = adapter.sample_molecules(adapter.load_model(), 2, stomax.sampler("stomax"),
+                                      n_steps=4, seed=0)
+    for k in ("positions", "atom_types", "node_mask"):
+        np.testing.assert_array_equal(direct[k], uni[k])
+
+
 def test_nfe_draws_the_quality_vs_nfe_figure(tmp_path):
     out = tmp_path / "run"
     res = bench("--samplers", "default,fake2call", "--nfe", "10,20,50", "--n-samples", 5, "--out", out)

@@ -22,14 +22,14 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Iterable, Sequence
 
 from ..errors import SamplerValueError
+from ..grid import SPACINGS
 from ..params import parse_value
 
 #: groups of parameters that are alternative axes of one sampler (joined, not multiplied)
 EXCLUSIVE_AXES: tuple[tuple[str, ...], ...] = (("p_prime", "p_double_prime"),)
 #: parameters the bench sets itself; a user may not sweep them
 RESERVED_PARAMS = ("rng", "seed")
-#: step spacings a cell can ask the adapters for (``sample_molecules(..., spacing=...)``)
-SPACINGS = ("uniform", "logsnr", "karras")
+#: the spacing of a cell that does not ask for one (the models' own grid)
 DEFAULT_SPACING = "uniform"
 
 
