@@ -77,6 +77,7 @@ def test_nfe_with_the_few_step_solvers(tmp_path):
     assert png_size(out / "nfe.png")[0] > 800
 
 
+@pytest.mark.filterwarnings("ignore:stomax.evaluate.*beyond 1000 A")  # heun at 3 steps: far-flung atoms
 def test_embedded_model_counts_its_network_calls_and_takes_the_spacing(tmp_path):
     """Through the embedded model's real chain: the NFE in the manifest is the loop's count, and a
     spacing changes the samples while uniform leaves the existing samplers' samples as they were."""
@@ -95,13 +96,13 @@ def test_embedded_model_counts_its_network_calls_and_takes_the_spacing(tmp_path)
     assert (rows["dpmpp_2m"]["steps"], rows["heun"]["steps"]) == (5, 3)
     assert all(r["nfe"] == 6 and not r["nfe_computed"] for r in rows.values())
     assert sorted(m["nfe"] for m in manifests(tmp_path / "nfe")) == [6, 6]
-    run(tmp_path / "uni", "--samplers", "stomax", "--steps", 4)
-    run(tmp_path / "log", "--samplers", "stomax", "--steps", 4, "--spacing", "logsnr")
+    run(tmp_path / "uni", "--samplers", "ddim", "--steps", 4)
+    run(tmp_path / "log", "--samplers", "ddim", "--steps", 4, "--spacing", "logsnr")
     (uni,), (log,) = cell_samples(tmp_path / "uni").values(), cell_samples(tmp_path / "log").values()
     assert not np.array_equal(uni["positions"], log["positions"])
     # the bench (which passes spacing="uniform") gives the samples of the adapter's own call without it
     adapter = get_adapter("embedded")
-    direct = adapter.sample_molecules(adapter.load_model(), 2, stomax.sampler("stomax"),
+    direct = adapter.sample_molecules(adapter.load_model(), 2, stomax.sampler("ddim"),
                                       n_steps=4, seed=0)
     for k in ("positions", "atom_types", "node_mask"):
         np.testing.assert_array_equal(direct[k], uni[k])
