@@ -211,6 +211,27 @@ class _PreNfeAdapter:
         return [self.adapter]
 
 
+def test_nfe_refuses_models_with_different_final_calls(tmp_path):
+    import test_bench_fakes as fakes
+
+    class TwoFinal(fakes.FakeAdapter):
+        name = "benchfake-2final"
+        final_calls = 2
+
+    plugin = _PreNfeAdapter()
+    plugin.adapter = TwoFinal()
+    register(plugin, name="bench-plugin:two-final")
+    res = bench("--model", "benchfake-2final", "--samplers", "default", "--nfe", 10, "--out", tmp_path / "x",
+                ok=False)
+    assert res.exit_code != 0 and "benchfake: 1, benchfake-2final: 2" in res.output, res.output
+    assert "separate runs" in res.output and not (tmp_path / "x").exists()
+    res = CliRunner().invoke(bench_command, ["--model", "benchfake-2final", "--samplers", "default", "--nfe", "10",
+                                             "--n-samples", "2", "--no-progress", "--no-data-row",
+                                             "--out", str(tmp_path / "alone")])
+    assert res.exit_code == 0, res.output
+    assert {(r["steps"], r["nfe"]) for r in results(tmp_path / "alone")["rows"]} == {(8, 10)}
+
+
 def test_an_adapter_without_spacing_or_nfe_still_benches(tmp_path):
     register(_PreNfeAdapter(), name="bench-plugin:pre-nfe")
     run = ["--model", "benchfake-old", "--no-progress", "--no-data-row", "--samplers", "stomax",
