@@ -345,13 +345,16 @@ def sample(chain: Chain, x: torch.Tensor, grid: Sequence, *,
     grid = list(grid)
     state = ChainState(grid) if state is None else state
     state.grid = grid
-    host = [chain.coefficients_at(t) for t in grid]
+    values = [chain.coefficients_at(t) for t in grid]
+    # schedule and times on the host: one read where they live on the device
+    copied = to_host([(*c, t) for c, t in zip(values, grid)])
+    host = state.host = [c[:2] for c in copied]
     first = None
     if chain.first_step is not None and len(grid) > 1:
         first = chain.first_step(chain.sampler, Coefficients(*host[0], *host[1]))
-    state.validated = validate(chain, grid, host, first)
-    state.host = to_host(host)
-    at = [_on(c, x) for c in host]
+    # validated on the host copies (no device read)
+    state.validated = validate(chain, [c[2] for c in copied], host, first)
+    at = [_on(c, x) for c in values]
     for i, (t, s) in enumerate(zip(grid[:-1], grid[1:])):
         sampler = first if i == 0 and first is not None else chain.sampler
         x, pred, out = step(chain, x, t, s, at_t=at[i], at_s=at[i + 1], sampler=sampler, state=state,

@@ -126,7 +126,35 @@ class SimulatedDevice(TorchDispatchMode):
                    isinstance(i, torch.Tensor) and i.dtype == torch.bool else (i,) for i in args[1]]
             flat = [j.to(META) if isinstance(j, torch.Tensor) else j for t in idx for j in t]
             return func(args[0], flat)
-        return func(*args, **kwargs)
+        out = func(*args, **kwargs)
+        self._fold(func, args, kwargs, out)
+        return out
+
+    @staticmethod
+    def _fold(func, args, kwargs, out) -> None:
+        """An op whose meta inputs are all model constants makes a constant: its real value is
+        computed on the CPU (schedule arithmetic on a table keeps its values; anything that
+        touches a sample or a random draw does not)."""
+        if not (isinstance(out, torch.Tensor) and out.device.type == "meta"):
+            return
+        flat = list(args) + list(kwargs.values())
+        flat = [x for a in flat for x in (a if isinstance(a, (list, tuple)) else (a,))]
+        metas = [x for x in flat if _is_meta(x)]
+        if not metas or any(_constant(x) is None for x in metas):
+            return
+
+        def real(a):
+            if isinstance(a, (list, tuple)):
+                return type(a)(real(x) for x in a)
+            return _constant(a) if _is_meta(a) else a
+        kw = {k: (torch.device("cpu") if k == "device" else real(v)) for k, v in kwargs.items()}
+        try:
+            value = func(*[real(a) for a in args], **kw)
+        except Exception:  # noqa: BLE001 - an op that cannot run on the CPU: no constant
+            return
+        if isinstance(value, torch.Tensor) and value.shape == out.shape and out.is_contiguous() \
+                and out.storage_offset() == 0:
+            _CONSTANTS[_key(out)] = (out, value.detach().contiguous().reshape(-1))
 
 
 #: storage of a meta tensor made by :func:`to_meta` -> its real values (flat, on the CPU)
@@ -153,6 +181,14 @@ def _tensors(module: torch.nn.Module) -> dict:
             if isinstance(value, torch.Tensor):
                 out[(mname, name)] = value
     return out
+
+
+def constant(values: torch.Tensor) -> torch.Tensor:
+    """A meta tensor holding ``values`` for the simulation (a model constant made on the device:
+    a host read of it is answered with ``values``)."""
+    v = values.to(META)
+    _CONSTANTS[_key(v)] = (v, values.detach().cpu().contiguous().reshape(-1))
+    return v
 
 
 def to_meta(module: torch.nn.Module) -> torch.nn.Module:

@@ -23,9 +23,9 @@ import stomax
 from stomax import loop, plugins
 from stomax.adapter import Adapter
 from stomax.hookspecs import hookimpl
-from simdevice import META, SimulatedDevice, to_meta
+from simdevice import META, SimulatedDevice, constant, to_meta
 
-SAMPLERS = ["default", "stomax", "ddim", "interp(p_prime=0.5)"]
+SAMPLERS = ["default", "stomax", "ddim", "interp(p_prime=0.5)", "dpmpp_2m", "dpmpp_2m_sde", "sa_solver", "heun"]
 
 
 def _sampler(spec: str):
@@ -135,12 +135,17 @@ def test_loop_chain_reads_nothing_per_step(linear, sampler, coeffs):
         chain = loop.Chain(linear, _sampler(sampler), noise=lambda _l: noise(like, mask, 3),
                            context={"node_mask": mask}, project=loop.masked_projection(mask, 3))
         grid = [k / n for k in range(n, 0, -1)] + [0.02]
-        if coeffs == "tensor":
-            grid = [torch.full((B, 1, 1), float(t), device=META) for t in grid]
-            chain.schedule = lambda t: _LinearAdapter().schedule(linear, t)
+        if coeffs == "tensor":  # schedule values made on the device (constants of the model)
+            table, times = {}, []
+            for t in grid:
+                mu, sigma = _LinearAdapter().schedule(linear, t)
+                times.append(constant(torch.full((B, 1, 1), float(t))))
+                table[id(times[-1])] = (constant(torch.full((B, 1, 1), mu)), constant(torch.full((B, 1, 1), sigma)))
+            grid = times
+            chain.schedule = lambda t: table[id(t)]
         state = loop.ChainState()
         x = loop.sample(chain, noise(like, mask, 3), grid, state=state)
-        assert x.device.type == "meta" and state.nfe == n
+        assert x.device.type == "meta" and state.nfe == (2 * n - 1 if sampler == "heun" else n)
 
     reads = _stomax_reads(run)
     _assert_zero_per_step(reads, per_chain_max=3)  # validation (tensor coefficients), mask once, final flag
@@ -215,7 +220,7 @@ def test_patched_edm_unigem_on_device(flavour, rng, options, one_torch_thread):
     repo = upstream_repo(flavour)
     models = {T: _edm_like(repo, flavour, timesteps=T) for T in (8, 16)}
     B, N = 3, 6
-    for sampler in ("default", "stomax"):
+    for sampler in ("default", "stomax", "sa_solver", "heun"):
         counts, upstream = {}, {}
         for T, model in models.items():
             with SimulatedDevice() as sim, warnings.catch_warnings():
@@ -245,7 +250,7 @@ def test_geobfn_on_device(rng, one_torch_thread):
     sizes = (3, 5)
     seg = torch.cat([torch.full((n,), k, dtype=torch.long) for k, n in enumerate(sizes)]).to(META)
     edges = geobfn._full_edges(sizes).to(META)
-    for sampler in ("default", "stomax", "ddim"):
+    for sampler in ("default", "stomax", "ddim", "dpmpp_2m_sde", "heun"):
         def run(n):
             with stomax.use(model, sampler, rng=rng), torch.no_grad():
                 traj = model(int(seg.numel()), edges, sample_steps=n, segment_ids=seg)

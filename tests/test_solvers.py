@@ -1,0 +1,211 @@
+"""The few-step solvers against an analytic model: Gaussian-mixture data with the exact noise
+predictor, through :mod:`stomax.loop` (the path every adapter's chain takes).
+
+* deterministic second-order solvers cut the endpoint error >= 3x when the step halves (DDIM ~2x);
+* the first-order reductions: ``dpmpp_2m``'s first step is ``ddim``, ``dpmpp_2m_sde``'s is
+  ``default``, ``sa_solver(order=1)`` is ``ddim`` at ``tau=0`` and ``default`` at ``tau=1``, to 1e-6;
+  its large-``tau`` limit is StoMax's mean with the posterior variance;
+* the stochastic solvers' samples are closer to the data (sliced W1) than ``default``'s at equal NFE;
+* NFE counts are exact, and budgets give the right step counts.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import stomax
+from stomax import loop, plugins
+from stomax.adapter import Adapter
+from stomax.grid import spaced_lattice_grid, spaced_times
+from stomax.samplers import Sampler
+from stomax.solvers import nfe_of, steps_for_nfe
+
+
+class GMM:
+    """x0 ~ 0.4 N((-2, 0, 0), 0.3 I) + 0.6 N((1.5, 1, 0), 0.5 I); alpha_t = cos(pi/2 (0.002 + 0.996 t))."""
+
+    m = torch.tensor([[-2.0, 0.0, 0.0], [1.5, 1.0, 0.0]], dtype=torch.float64)
+    s2 = torch.tensor([0.3, 0.5], dtype=torch.float64)
+    w = torch.tensor([0.4, 0.6], dtype=torch.float64)
+
+    @staticmethod
+    def schedule(t):
+        a = math.cos(math.pi / 2 * (0.002 + 0.996 * float(t)))
+        return a, math.sqrt(1 - a * a)
+
+    def eps(self, x, t):
+        mu, sg = self.schedule(t)
+        var = mu * mu * self.s2 + sg * sg
+        d = x.unsqueeze(-2) - mu * self.m
+        logp = torch.log(self.w) - 0.5 * (d * d).sum(-1) / var - 1.5 * torch.log(var)
+        r = torch.softmax(logp, -1).unsqueeze(-1)
+        x0 = (r * (self.m + (mu * self.s2 / var).unsqueeze(-1) * d)).sum(-2)
+        return (x - mu * x0) / sg
+
+    def data(self, n, seed=5):
+        gen = torch.Generator().manual_seed(seed)
+        k = torch.multinomial(self.w, n, replacement=True, generator=gen)
+        return self.m[k] + torch.randn(n, 3, generator=gen, dtype=torch.float64) * self.s2[k].sqrt().unsqueeze(-1)
+
+
+class GMMAdapter(Adapter):
+    name = "gmm-solver-test"
+
+    def claims(self, target):
+        return isinstance(target, GMM)
+
+    def predict_eps(self, model, x_t, t, context):
+        return model.eps(x_t, t)
+
+    def schedule(self, model, t):
+        return model.schedule(t)
+
+
+@pytest.fixture(scope="module")
+def gmm():
+    adapter = GMMAdapter()
+    plugins.register(adapter, name=adapter.name)
+    yield GMM()
+    plugins.unregister(adapter)
+
+
+def lam(t):
+    mu, sg = GMM.schedule(t)
+    return math.log(mu / sg)
+
+
+def grid(n, spacing="uniform"):
+    return spaced_times(n, spacing, lam, 1.0, 0.0)
+
+
+def run(model, sampler, x, g, seed=0):
+    torch.manual_seed(seed)
+    chain = loop.Chain(model, sampler, noise=lambda like: torch.randn(like.shape, dtype=like.dtype))
+    state = loop.ChainState()
+    out = loop.sample(chain, x.clone(), g, state=state)
+    return out, state
+
+
+def smp(name, **kw):
+    return stomax.sampler(name, **kw)
+
+
+@pytest.fixture(scope="module")
+def x_T():
+    return torch.randn(1, 300, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+
+
+def test_second_order_solvers_converge_at_second_order(gmm, x_T):
+    ref, _ = run(gmm, smp("dpmpp_2m"), x_T, grid(2000))
+    ratios = {}
+    for name, kw in [("ddim", {}), ("dpmpp_2m", {}), ("heun", {}), ("sa_solver", {"tau": 0.0}),
+                     ("sa_solver", {"tau": 0.0, "order": 3})]:
+        e40 = (run(gmm, smp(name, **kw), x_T, grid(40))[0] - ref).abs().max().item()
+        e80 = (run(gmm, smp(name, **kw), x_T, grid(80))[0] - ref).abs().max().item()
+        ratios[smp(name, **kw).label()] = e40 / e80
+    assert 1.5 < ratios["ddim"] < 2.5, ratios
+    for label, r in ratios.items():
+        if label != "ddim":
+            assert r >= 3.0, f"{label}: endpoint error fell only {r:.2f}x when the step halved ({ratios})"
+
+
+@pytest.mark.parametrize("solver,member", [
+    (("dpmpp_2m", {}), ("ddim", {})),
+    (("dpmpp_2m_sde", {}), ("default", {})),
+    (("dpmpp_2m_sde", {"eta": 0.0}), ("ddim", {})),
+    (("sa_solver", {"tau": 0.0}), ("ddim", {})),
+    (("sa_solver", {"tau": 1.0}), ("default", {})),
+])
+def test_the_first_step_is_the_family_member(gmm, x_T, solver, member):
+    """One step (no history yet): the solver's step is its first-order family member."""
+    g = [1.0, 0.7]
+    a, _ = run(gmm, smp(solver[0], **solver[1]), x_T, g, seed=3)
+    b, _ = run(gmm, smp(member[0], **member[1]), x_T, g, seed=3)
+    assert (a - b).abs().max().item() < 1e-6
+
+
+@pytest.mark.parametrize("tau,member", [(0.0, "ddim"), (1.0, "default")])
+def test_sa_solver_order_1_is_the_family_member_on_a_whole_chain(gmm, x_T, tau, member):
+    a, _ = run(gmm, smp("sa_solver", order=1, tau=tau), x_T, grid(12), seed=4)
+    b, _ = run(gmm, smp(member), x_T, grid(12), seed=4)
+    assert (a - b).abs().max().item() < 1e-6
+
+
+def test_sa_solver_large_tau_is_stomax_mean_with_the_posterior_variance():
+    sa = smp("sa_solver", order=1, tau=30.0)
+    stomax_post = smp("stomax", var="posterior", allow_biased=True)
+    stomax_sde = smp("stomax")
+    c = (0.5, 0.8, 0.7, 0.6)  # mu_t, sigma_t, mu_s, sigma_s: lambda rises
+    g, v = (float(x) for x in sa.coefficients(*c))
+    gp, vp = (float(x) for x in stomax_post.coefficients(*c))
+    _, vs = (float(x) for x in stomax_sde.coefficients(*c))
+    assert abs(g - gp) < 1e-6 and abs(v - vp) < 1e-6   # gamma -> 0, var -> sigma_s^2
+    assert abs(v - vs) > 0.1                            # not StoMax's 2 sigma_t sigma_s
+
+
+def _w1(a, b):
+    dirs = torch.nn.functional.normalize(torch.randn(16, 3, generator=torch.Generator().manual_seed(0),
+                                                     dtype=torch.float64), dim=-1)
+    return sum((torch.sort(a @ d).values - torch.sort(b @ d).values).abs().mean().item() for d in dirs) / 16
+
+
+def test_stochastic_solvers_reach_the_data_faster_than_default(gmm):
+    data = gmm.data(4000)
+    x = torch.randn(1, 4000, 3, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    g = grid(20, "logsnr")
+    w = {name: _w1(run(gmm, smp(name), x, g, seed=7)[0][0], data) for name in ("default", "dpmpp_2m_sde", "sa_solver")}
+    assert w["dpmpp_2m_sde"] < w["default"] and w["sa_solver"] < w["default"], w
+
+
+@pytest.mark.parametrize("name,calls", [("default", lambda n: n), ("dpmpp_2m", lambda n: n),
+                                        ("sa_solver", lambda n: n), ("heun", lambda n: 2 * n - 1)])
+def test_nfe_is_counted_exactly(gmm, x_T, name, calls):
+    for n in (1, 5, 9):
+        _, state = run(gmm, smp(name), x_T, grid(n))
+        assert state.nfe == calls(n) == nfe_of(smp(name), n, 0)
+
+
+def test_budgets():
+    assert steps_for_nfe(smp("default"), 20) == 19        # + 1 final decode
+    assert steps_for_nfe(smp("dpmpp_2m"), 10, final_calls=0) == 10
+    assert steps_for_nfe(smp("heun"), 20) == 10           # 2 * 10 - 1 + 1
+    assert nfe_of(smp("heun"), steps_for_nfe(smp("heun"), 21), 1) <= 21
+    with pytest.raises(stomax.errors.SamplerValueError, match="budget"):
+        steps_for_nfe(smp("heun"), 1)
+
+
+@pytest.mark.parametrize("spec", [("dpmpp_2m", {}), ("dpmpp_2m_sde", {"eta": 0.5}), ("sa_solver", {"order": 3, "tau": 0.7}),
+                                  ("heun", {}), ("sa_solver", {"temperature": 0.9})])
+def test_solver_configs_round_trip(spec):
+    s = smp(spec[0], **spec[1])
+    assert Sampler.from_config(s.config()) == s
+    assert s.label().startswith(spec[0])
+
+
+@pytest.mark.parametrize("bad", [{"order": 4}, {"tau": -1}, {"tau": "x"}])
+def test_solver_parameters_are_checked(bad):
+    with pytest.raises(stomax.errors.SamplerValueError):
+        smp("sa_solver", **bad)
+
+
+def test_spacings_on_the_lattice():
+    from stomax.embedded.schedule import Schedule
+
+    s = Schedule(1000)
+    lam_k = np.log(s.mu) - np.log(s.sigma)
+    for spacing in ("uniform", "logsnr", "karras"):
+        for n in (5, 10, 50, 200):
+            g = spaced_lattice_grid(1000, n, spacing, lam_k)
+            assert g[0] == 1000 and g[-1] == 0 and len(g) == n + 1
+            assert all(a > b for a, b in zip(g, g[1:])), (spacing, n, g)
+    g = spaced_lattice_grid(1000, 10, "logsnr", lam_k)
+    steps = np.diff(lam_k[g])
+    assert steps.max() / steps.min() < 3  # near-uniform in lambda (lattice snapping aside)
+
+
+def test_spacing_is_checked():
+    with pytest.raises(stomax.errors.SamplerValueError, match="spacing"):
+        spaced_lattice_grid(100, 10, "cosine", None)
