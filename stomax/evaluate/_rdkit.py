@@ -2,7 +2,8 @@
 
 Molecules are passed as flat arrays (atom symbols by index, bonds as
 (i, j, order) rows with i > j in row-major order, which is the order EDM adds
-them in) so that chunks are cheap to ship to workers.
+them in; under the revisited protocol also the coordinates, from which RDKit's
+``rdDetermineBonds`` finds the bonds) so that chunks are cheap to ship to workers.
 """
 from __future__ import annotations
 
@@ -35,28 +36,141 @@ def _sanitize_smiles(mol):
     return Chem.MolToSmiles(mol), None
 
 
+#: the revisited protocol from 3D: molecules larger than this are not given to RDKit's bond-order
+#: search (its cost grows with the size of a conjugated system); they take the length-band fallback
+REVISITED_MAX_ATOMS = 300
+#: per-molecule bound on RDKit's bond-order search (``DetermineBondOrders(maxIterations=...)``);
+#: the QM9 test set needs far fewer (none reaches 1,000)
+REVISITED_MAX_ITERATIONS = 100_000
+#: where a molecule's revisited bonds came from (``MoleculeRecord.bond_source``)
+BONDS_RDKIT, BONDS_RDKIT_HUECKEL, BONDS_FALLBACK = "rdkit", "rdkit-hueckel", "length-bands"
+
+
+class _quiet_stderr:
+    """Silence file descriptor 2 inside the block (RDKit's extended-Hueckel code prints
+    "!!! Warning !!!" lines from C for close atoms; a block around one library call)."""
+
+    def __enter__(self):
+        import os
+        import sys
+
+        try:
+            sys.stderr.flush()
+            self.saved = os.dup(2)
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, 2)
+            os.close(null)
+        except OSError:  # no fd 2 to redirect: run as it is
+            self.saved = None
+        return self
+
+    def __exit__(self, *exc):
+        import os
+
+        if self.saved is not None:
+            os.dup2(self.saved, 2)
+            os.close(self.saved)
+        return False
+
+
+def determine_bonds(symbols, xyz, charge: int = 0):
+    """Bonds, bond orders and formal charges of a molecule from its coordinates by RDKit's
+    ``rdDetermineBonds`` (xyz2mol: ``DetermineConnectivity``, then ``DetermineBondOrders`` with the
+    molecule's total charge).  Connectivity by RDKit's default (connect-the-dots) first; where no
+    bond orders fit it (strained cages, where a 1-3 distance passes for a bond), connectivity by
+    extended Hueckel theory.  -> (molecule, source) or (None, why no assignment was found)."""
+    from rdkit import Chem
+    from rdkit.Chem import rdDetermineBonds
+    from rdkit.Geometry import Point3D
+
+    n = len(symbols)
+    if n > REVISITED_MAX_ATOMS:
+        return None, f"{n} atoms, more than the {REVISITED_MAX_ATOMS} given to RDKit's bond-order search"
+    base = Chem.RWMol()
+    for s in symbols:
+        base.AddAtom(Chem.Atom(s))
+    conf = Chem.Conformer(n)
+    for k in range(n):
+        conf.SetAtomPosition(k, Point3D(*map(float, xyz[k])))
+    base.AddConformer(conf, assignId=True)
+    why = None
+    for source in (BONDS_RDKIT, BONDS_RDKIT_HUECKEL):
+        mol = Chem.Mol(base)
+        try:
+            if source == BONDS_RDKIT:
+                rdDetermineBonds.DetermineConnectivity(mol)
+            else:
+                with _quiet_stderr():
+                    rdDetermineBonds.DetermineConnectivity(mol, useHueckel=True, charge=int(charge))
+            rdDetermineBonds.DetermineBondOrders(mol, charge=int(charge), embedChiral=False,
+                                                 maxIterations=REVISITED_MAX_ITERATIONS)
+            return mol, source
+        except Exception as e:  # noqa: BLE001 - RDKit raises ValueError / RuntimeError / its own
+            why = f"{' '.join(str(e).split()) or type(e).__name__}"
+    return None, f"rdDetermineBonds: {why}"
+
+
+def _bond_rows(mol):
+    """RDKit bonds -> (i, j, order, aromatic) rows (aromatic bonds: order 1, flag 1)."""
+    rows = []
+    for b in mol.GetBonds():
+        ar = b.GetIsAromatic() or b.GetBondType() == _init()[4]
+        rows.append((b.GetBeginAtomIdx(), b.GetEndAtomIdx(), 1 if ar else int(b.GetBondTypeAsDouble()), int(ar)))
+    return rows
+
+
+def _score_determined(mol, source):
+    """Score RDKit's bonded molecule: stability on the graph RDKit's sanitisation gives it
+    (aromatic bonds perceived, the form of the reference's sanitised GEOM molecules; the bonds as
+    determined where sanitisation fails), validity = sanitises and is one fragment."""
+    from rdkit import Chem
+
+    from .revisited import atom_verdicts, is_valid
+
+    m = Chem.Mol(mol)
+    full, _ = _sanitize_smiles(m)
+    if full is None:
+        m = mol
+    ok, _, why = atom_verdicts(m)
+    valid, reason = is_valid(m)
+    nfrag = len(Chem.GetMolFrags(m))
+    extra = (source, _bond_rows(m), [a.GetFormalCharge() for a in m.GetAtoms()])
+    return valid, (full if valid else None), full, nfrag, reason or why, ok, extra
+
+
 def _revisited_graph(mol, symbols, bonds, formal_charges):
-    """The opt-in "revisited" protocol (:mod:`.revisited`): a ring bond whose length lies in the
-    aromatic band becomes an aromatic bond of ``mol`` (in place, so RDKit sanitises that graph,
-    as the reference does) and each atom's (aromatic bonds, other valence) must be in the
-    revisited table for its element and formal charge.  -> per-atom stability (list of bool).
-    """
+    """The revisited protocol's fallback where RDKit finds no bonds from 3D: a ring bond whose
+    length lies in the aromatic band becomes an aromatic bond of ``mol`` (in place, so RDKit
+    sanitises that graph) and each atom's (aromatic bonds, other valence) must be in the
+    revisited table for its element and formal charge.  -> (per-atom stability, bond rows)."""
     from .revisited import mark_aromatic, ring_aromatic, stable_atoms
 
     rows = bonds.tolist() if hasattr(bonds, "tolist") else list(bonds)
     arom = ring_aromatic(mol, [r[3] for r in rows])
     mark_aromatic(mol, arom)
-    rows = [(int(i), int(j), int(o), ar) for (i, j, o, _), ar in zip(rows, arom)]
-    return stable_atoms(symbols, formal_charges, rows)
+    rows = [(int(i), int(j), int(o), int(ar)) for (i, j, o, _), ar in zip(rows, arom)]
+    return stable_atoms(symbols, formal_charges, rows), rows
 
 
-def score_one(symbols, bonds, protocol="edm", formal_charges=None):
-    """-> (valid, smiles, full_smiles, n_fragments, reason, revisited per-atom stability|None)."""
+def score_one(symbols, bonds, protocol="edm", formal_charges=None, xyz=None):
+    """-> (valid, smiles, full_smiles, n_fragments, reason, revisited per-atom stability|None,
+    revisited (bond source, bond rows, formal charges)|None).
+
+    Under the revisited protocol with coordinates ``xyz`` the bonds come from RDKit
+    (:func:`determine_bonds`); where it finds none, from ``bonds`` (EDM's distance bonds) and the
+    aromatic length bands, with the source saying so."""
     from rdkit import Chem
 
     bt = _init()
-    rev = None
+    rev = extra = None
+    fallback = BONDS_FALLBACK
     try:
+        if protocol == "revisited" and xyz is not None:
+            q = 0 if formal_charges is None else int(sum(int(c) for c in formal_charges))
+            det, how = determine_bonds(symbols, xyz, q)
+            if det is not None:
+                return _score_determined(det, how)
+            fallback = f"{BONDS_FALLBACK} ({how})"
         mol = Chem.RWMol()
         for k, s in enumerate(symbols):
             if formal_charges is not None and formal_charges[k]:
@@ -72,39 +186,43 @@ def score_one(symbols, bonds, protocol="edm", formal_charges=None):
         for b in blist:
             add(b[0], b[1], bt[b[2]])
         if protocol == "revisited":
-            rev = _revisited_graph(mol, symbols, bonds, formal_charges)
+            rev, rows = _revisited_graph(mol, symbols, bonds, formal_charges)
+            q = [0] * len(symbols) if formal_charges is None else [int(c) for c in formal_charges]
+            extra = (fallback, rows, q)
         full, err = _sanitize_smiles(mol)
         if full is None:
-            return False, None, None, 0, f"RDKit sanitization failed: {err}", rev
+            return False, None, None, 0, f"RDKit sanitization failed: {err}", rev, extra
         nfrag = len(Chem.GetMolFrags(mol))
         if protocol == "revisited":
             if nfrag != 1:
-                return False, None, full, nfrag, f"disconnected: {nfrag} fragments (the revisited protocol needs one)", rev
-            return True, full, full, 1, None, rev
+                return (False, None, full, nfrag, f"disconnected: {nfrag} fragments (the revisited protocol needs one)",
+                        rev, extra)
+            return True, full, full, 1, None, rev, extra
         if nfrag <= 1:
             # The largest fragment is the molecule itself; re-sanitising the
             # copy gives the same SMILES (checked against EDM's code).
-            return True, full, full, nfrag, None, rev
+            return True, full, full, nfrag, None, rev, extra
         frags = Chem.GetMolFrags(mol, asMols=True)
         largest = max(frags, default=mol, key=lambda m: m.GetNumAtoms())
         smiles, err = _sanitize_smiles(largest)
         # EDM counts the molecule valid even if the fragment's SMILES fails.
-        return True, smiles, full, nfrag, (None if smiles is not None else f"largest fragment: {err}"), rev
+        return True, smiles, full, nfrag, (None if smiles is not None else f"largest fragment: {err}"), rev, extra
     except Exception as e:  # never let one molecule crash the batch
-        return False, None, None, 0, f"RDKit error: {type(e).__name__}: {e}", rev
+        return False, None, None, 0, f"RDKit error: {type(e).__name__}: {e}", rev, extra
 
 
 def score_range(lo, hi, data=None):
     """Score molecules lo..hi-1 of the packed job arrays."""
     d = data if data is not None else _SHARED
-    decoder, types, toff, bonds, boff, protocol, charges = d
+    decoder, types, toff, bonds, boff, protocol, charges, coords = d
     out = []
     for m in range(lo, hi):
         t = types[toff[m]:toff[m + 1]]
         syms = [decoder[x] for x in t]
         b = bonds[boff[m]:boff[m + 1]]
         fc = None if charges is None else charges[toff[m]:toff[m + 1]]
-        out.append(score_one(syms, b, protocol, fc))
+        xyz = None if coords is None else coords[toff[m]:toff[m + 1]]
+        out.append(score_one(syms, b, protocol, fc, xyz))
     return out
 
 
@@ -192,8 +310,9 @@ def _score_parallel(data, n, n_jobs, mp, ProcessPoolExecutor):
 
 
 def _slice(data, a, b):
-    decoder, types, toff, bonds, boff, protocol, charges = data
+    decoder, types, toff, bonds, boff, protocol, charges, coords = data
     t = types[toff[a]:toff[b]]
     bb = bonds[boff[a]:boff[b]]
     c = None if charges is None else charges[toff[a]:toff[b]]
-    return decoder, t, toff[a:b + 1] - toff[a], bb, boff[a:b + 1] - boff[a], protocol, c
+    x = None if coords is None else coords[toff[a]:toff[b]]
+    return decoder, t, toff[a:b + 1] - toff[a], bb, boff[a:b + 1] - boff[a], protocol, c, x

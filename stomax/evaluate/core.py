@@ -18,9 +18,10 @@ DATASETS = ("qm9", "geom")
 _DATASET_ALIASES = {"qm9": "qm9", "qm9_with_h": "qm9", "geom": "geom", "geom-drugs": "geom",
                     "geom_drugs": "geom", "drugs": "geom"}
 
-# Aromatic bond lengths (pm) used by the opt-in "revisited" protocol: a ring
-# bond within +-AROMATIC_BAND pm of these counts as aromatic (typical values
-# for benzene, pyridine/pyrrole, pyrazole, furan, thiophene rings).
+# Aromatic bond lengths (pm) of the opt-in "revisited" protocol's named fallback (bond source
+# "length-bands", counted per run) for a molecule RDKit's rdDetermineBonds finds no bonds for: a
+# ring bond within +-AROMATIC_BAND pm of these counts as aromatic (typical values for benzene,
+# pyridine/pyrrole, pyrazole, furan, thiophene rings).
 AROMATIC_LENGTHS_PM = {("C", "C"): 139.5, ("C", "N"): 135.0, ("N", "N"): 134.0,
                        ("C", "O"): 136.5, ("C", "S"): 171.5, ("N", "O"): 139.0,
                        ("N", "S"): 165.0, ("B", "C"): 152.0, ("C", "P"): 175.0}
@@ -52,9 +53,16 @@ class MoleculeRecord:
     reason: str | None = None
     full_smiles: str | None = None
     n_fragments: int = 0
+    #: revisited protocol only: where the bonds came from — "rdkit" (RDKit's rdDetermineBonds),
+    #: "rdkit-hueckel" (the same with extended-Hueckel connectivity) or "length-bands (why)" (the
+    #: named fallback where RDKit found no bonds); None under the EDM protocol
+    bond_source: str | None = None
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        if d["bond_source"] is None:  # EDM records: the fields they always had
+            del d["bond_source"]
+        return d
 
 
 @dataclasses.dataclass
@@ -70,6 +78,9 @@ class Report:
     #: indexing); set by :func:`evaluate`, None on reports rebuilt from JSON
     bonds: Any = dataclasses.field(default=None, repr=False, compare=False)
     atom_stable: Any = dataclasses.field(default=None, repr=False, compare=False)
+    #: revisited protocol: the formal charges (M, N) int the scored graphs carry (RDKit's
+    #: assignment from 3D, or the input's on the fallback), same indexing; None otherwise
+    formal_charges: Any = dataclasses.field(default=None, repr=False, compare=False)
 
     def to_dict(self, molecules: bool = False) -> dict:
         d = dict(self.metrics)
@@ -109,6 +120,10 @@ class Report:
             if not r.valid and r.reason:
                 k = r.reason.split(":")[0]
                 reasons[k] = reasons.get(k, 0) + 1
+        if m.get("protocol") == "revisited" and "n_bonds_fallback" in m:
+            lines.append(f"  bonds from 3D: {m['n_bonds_rdkit']} by RDKit rdDetermineBonds "
+                         f"({m['n_bonds_rdkit_hueckel']} with Hueckel connectivity), "
+                         f"{m['n_bonds_fallback']} by the length-band fallback")
         if reasons:
             lines.append("  invalid molecules by reason:")
             for k, v in sorted(reasons.items(), key=lambda kv: -kv[1])[:8]:
@@ -311,6 +326,13 @@ def compute_metrics(records: Sequence[MoleculeRecord], *, dataset: str, protocol
     m["valid_and_unique"] = m["validity"] * m["uniqueness"]
     if reference is not None:
         m["novelty"] = (sum(1 for s in unique if s not in reference) / len(unique)) if unique else 0.0
+    if protocol == "revisited":  # where the bonds came from; the fallback is never silent
+        from ._rdkit import BONDS_FALLBACK, BONDS_RDKIT, BONDS_RDKIT_HUECKEL
+
+        src = [r.bond_source or "" for r in records]
+        m["n_bonds_rdkit"] = sum(s in (BONDS_RDKIT, BONDS_RDKIT_HUECKEL) for s in src)
+        m["n_bonds_rdkit_hueckel"] = sum(s == BONDS_RDKIT_HUECKEL for s in src)
+        m["n_bonds_fallback"] = sum(s.startswith(BONDS_FALLBACK) for s in src)
     m.update({
         "n_molecules": M, "n_atoms": n_atoms, "n_stable_molecules": n_stable,
         "n_stable_atoms": n_stable_atoms, "n_valid": n_valid, "n_unique": len(unique),
@@ -338,6 +360,9 @@ def merge_reports(reports: Iterable[Report], reference_smiles=None) -> Report:
         width = max(r.atom_stable.shape[1] for r in reports)
         rep.atom_stable = np.concatenate([np.pad(r.atom_stable, [(0, 0), (0, width - r.atom_stable.shape[1])])
                                           for r in reports])
+        if all(r.formal_charges is not None for r in reports):
+            rep.formal_charges = np.concatenate([np.pad(r.formal_charges, [(0, 0), (0, width - r.formal_charges.shape[1])])
+                                                 for r in reports])
     rep.metrics = compute_metrics(mols, dataset=rep.dataset, protocol=rep.protocol, reference=ref)
     return rep
 
@@ -403,7 +428,9 @@ def evaluate(positions, atom_types, node_mask=None, *, dataset: str = "qm9", pro
     dataset's atom decoder (QM9: H,C,N,O,F; GEOM: EDM's 16 elements) or a
     one-hot (M, N, K); node_mask: (M, N) or (M, N, 1) bool (None = all atoms).
     numpy arrays or torch tensors.  formal_charges (M, N) int is used by the
-    "revisited" protocol only.
+    "revisited" protocol only: their sum is the molecule's total charge given to RDKit's
+    bond perception (which places the charges itself), and they are the atoms' charges on the
+    length-band fallback.
     """
     dataset = _norm_dataset(dataset)
     protocol = _norm_protocol(protocol)
@@ -469,24 +496,42 @@ def evaluate(positions, atom_types, node_mask=None, *, dataset: str = "qm9", pro
     toff = np.concatenate([[0], np.cumsum(nat[todo])])
     types_flat = Tk[todo][slot[todo]]
     fc_flat = None if FCc is None else FCc[todo][slot[todo]]
-    packed = (decoder, types_flat, toff, allb[:, 1:], boff, protocol, fc_flat)
+    # the revisited protocol perceives bonds from the coordinates with RDKit (in the workers)
+    xyz_flat = Pc[todo][slot[todo]].astype(np.float64) if protocol == "revisited" else None
+    packed = (decoder, types_flat, toff, allb[:, 1:], boff, protocol, fc_flat, xyz_flat)
     results = _rdkit.score_packed(packed, n_jobs)
 
     records = []
     res_iter = iter(results)
     nat_l, todo_l, nst_l = nat.tolist(), is_todo.tolist(), n_stable.tolist()
     Rec = MoleculeRecord
+    revisited = protocol == "revisited"
+    rev_bonds, rev_charges = [], None
+    if revisited:  # the input's charges, replaced by RDKit's where it bonds the molecule
+        rev_charges = np.zeros((M, N), dtype=np.int64) if FCc is None else FCc.copy()
     for m in range(M):
         n = nat_l[m]
         if todo_l[m]:
-            valid, smi, full, nfrag, reason, rev_stable = next(res_iter)
+            valid, smi, full, nfrag, reason, rev_stable, extra = next(res_iter)
             if rev_stable is None:
                 ns = nst_l[m]
             else:  # the revisited rule's per-atom flags, from the RDKit workers
                 ns = int(sum(rev_stable))
                 atom_ok[m, :n] = rev_stable
-            records.append(Rec(ns == n, ns, n, bool(valid), smi, reason, full, nfrag))
+            source = None
+            if revisited:
+                if rev_stable is None:  # RDKit failed on it: no atom counts as stable
+                    ns = 0
+                    atom_ok[m, :n] = False
+                if extra is not None:  # the graph that was scored: bonds and formal charges
+                    source, rows, q = extra
+                    rev_bonds.extend((m, i, j, o, a) for i, j, o, a in rows)
+                    rev_charges[m, :n] = q
+            records.append(Rec(ns == n, ns, n, bool(valid), smi, reason, full, nfrag, source))
             continue
+        if revisited:  # not scored: the revisited table counts none of its atoms as stable
+            nst_l[m] = 0
+            atom_ok[m, :n] = False
         if n == 0:
             reason = "no atoms"
         elif nonfinite[m]:
@@ -496,8 +541,13 @@ def evaluate(positions, atom_types, node_mask=None, *, dataset: str = "qm9", pro
             bad = np.nonzero(~known[m, :n])[0]
             reason = (f"unknown element: type index {int(Tc[m, bad[0]])} at atom {int(bad[0])} "
                       f"(decoder {'/'.join(decoder)})")
+            if revisited:
+                reason += ("; the revisited protocol cannot bond or score an element the decoder lacks "
+                           "(none of its atoms counts as stable)")
         records.append(Rec(False, nst_l[m], n, False, None, reason, None, 0))
 
+    if revisited:
+        allb = np.array(rev_bonds, dtype=np.int64).reshape(-1, 5)
     metrics = compute_metrics(records, dataset=dataset, protocol=protocol, reference=ref)
     if notes:
         import warnings
@@ -506,7 +556,8 @@ def evaluate(positions, atom_types, node_mask=None, *, dataset: str = "qm9", pro
 
         for note in notes:
             warnings.warn(f"stomax.evaluate: {note}", StomaxWarning, stacklevel=2)
-    return Report(metrics, records, dataset, protocol, notes, bonds=allb, atom_stable=atom_ok)
+    return Report(metrics, records, dataset, protocol, notes, bonds=allb, atom_stable=atom_ok,
+                  formal_charges=rev_charges)
 
 
 def evaluate_edm(molecules: dict | None = None, *, one_hot=None, x=None, node_mask=None, charges=None,

@@ -69,6 +69,8 @@ def report_mols(report: Report, positions, atom_types, node_mask=None, formal_ch
         raise ValueError(f"{len(P)} molecules given but the report scored {len(report.molecules)}")
     FC = None if formal_charges is None else np.asarray(_to_numpy(formal_charges)).astype(np.int64)
     Pc, Tc, FCc = _compact(P, T, mask, FC)
+    if report.formal_charges is not None:  # revisited: the charges of the graph it scored
+        FCc = report.formal_charges
     bonds = report.bonds
     starts = np.searchsorted(bonds[:, 0], np.arange(len(P)))
     ends = np.searchsorted(bonds[:, 0], np.arange(len(P)), side="right")
@@ -80,7 +82,7 @@ def report_mols(report: Report, positions, atom_types, node_mask=None, formal_ch
         for k in range(n):
             t = int(Tc[m, k])
             atom = Chem.Atom(decoder[t] if 0 <= t < len(decoder) else 0)
-            if FCc is not None and FCc[m, k]:
+            if FCc is not None and FCc[m, k] and atom.GetAtomicNum():  # RDKit cannot write a charged dummy
                 atom.SetFormalCharge(int(FCc[m, k]))
             atom.SetNoImplicit(True)
             mol.AddAtom(atom)

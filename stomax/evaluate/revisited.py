@@ -38,9 +38,9 @@ VALENCE_TUPLES: dict[str, dict[int, tuple[tuple[int, int], ...]]] = {
     "Bi": {0: ((0, 3),), 2: ((0, 5),)},
 }
 
-#: bond order code for an aromatic bond in the ``(i, j, order)`` rows below (RDKit's
-#: GetBondTypeAsDouble() gives 1.5; both are accepted)
-AROMATIC = 4
+#: bond order of an aromatic bond in the ``(i, j, order)`` rows below (RDKit's
+#: GetBondTypeAsDouble()); an order of 4 is a quadruple bond (valence 4), as in the reference
+AROMATIC = 1.5
 
 
 def _charge_label(q: int) -> str:
@@ -51,12 +51,13 @@ def atom_tuples(n_atoms: int, bonds: Iterable[Sequence]) -> list[tuple[int, int]
     """(aromatic bond count, sum of the other bond orders) per atom.
 
     ``bonds``: rows ``(i, j, order)`` or ``(i, j, order, aromatic)``; a bond is aromatic when
-    its order is 1.5 or :data:`AROMATIC` or its fourth field is true."""
+    its order is :data:`AROMATIC` (1.5) or its fourth field is true.  Any other order counts
+    towards the valence as it is (a quadruple bond, order 4, adds 4), as in the reference."""
     a = [0] * n_atoms
     v = [0.0] * n_atoms
     for b in bonds:
         i, j, o = int(b[0]), int(b[1]), float(b[2])
-        arom = o == 1.5 or o == AROMATIC or (len(b) > 3 and bool(b[3]))
+        arom = o == AROMATIC or (len(b) > 3 and bool(b[3]))
         for k in (i, j):
             if arom:
                 a[k] += 1
@@ -148,20 +149,26 @@ def is_valid(mol) -> tuple[bool, str | None]:
     return True, None
 
 
+def atom_verdicts(mol) -> tuple[list[bool], list[int], str | None]:
+    """Per-atom stability of an RDKit molecule with its own bonds -> (stable per atom, the atoms
+    counted (a dummy atom, atomic number 0, is skipped, as the reference skips it), why the
+    first counted unstable atom is unstable or None)."""
+    atoms = list(mol.GetAtoms())
+    symbols = [a.GetSymbol() for a in atoms]
+    charges = [a.GetFormalCharge() for a in atoms]
+    tuples = atom_tuples(len(atoms), mol_bonds(mol))
+    ok = [atom_stable(s, q, t) for s, q, t in zip(symbols, charges, tuples)]
+    counted = [k for k, a in enumerate(atoms) if a.GetAtomicNum() != 0]
+    bad = next((k for k in counted if not ok[k]), None)
+    why = None if bad is None else f"unstable atom {bad}: {why_unstable(symbols[bad], charges[bad], tuples[bad])}"
+    return ok, counted, why
+
+
 def score_mol(mol) -> RevisitedResult:
     """Score an RDKit molecule with its own bonds (aromatic bonds as RDKit AROMATIC bonds;
     explicit hydrogens as atoms), as the reference's ``compute_molecules_stability`` does:
     stability from the bonds as given, validity from sanitising a copy."""
-    atoms = list(mol.GetAtoms())
-    symbols = [a.GetSymbol() for a in atoms]
-    charges = [a.GetFormalCharge() for a in atoms]
-    dummy = [a.GetAtomicNum() == 0 for a in atoms]
-    tuples = atom_tuples(len(atoms), mol_bonds(mol))
-    ok = [atom_stable(s, q, t) for s, q, t in zip(symbols, charges, tuples)]
-    counted = [k for k in range(len(atoms)) if not dummy[k]]
+    ok, counted, why = atom_verdicts(mol)
     n_stable = sum(ok[k] for k in counted)
     valid, reason = is_valid(mol)
-    if reason is None and n_stable < len(counted):
-        k = next(k for k in counted if not ok[k])
-        reason = f"unstable atom {k}: {why_unstable(symbols[k], charges[k], tuples[k])}"
-    return RevisitedResult(valid, n_stable == len(counted), n_stable, len(counted), reason)
+    return RevisitedResult(valid, n_stable == len(counted), n_stable, len(counted), reason or why)
