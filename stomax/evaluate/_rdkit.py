@@ -42,6 +42,9 @@ REVISITED_MAX_ATOMS = 300
 #: per-molecule bound on RDKit's bond-order search (``DetermineBondOrders(maxIterations=...)``);
 #: the QM9 test set needs far fewer (none reaches 1,000)
 REVISITED_MAX_ITERATIONS = 100_000
+#: RDKit's extended-Hueckel connectivity is not tried on a molecule with two atoms closer than
+#: this (Angstrom): it crashes the process (SIGSEGV) on atoms at one point (RDKit 2026.09)
+HUECKEL_MIN_DISTANCE = 0.1
 #: where a molecule's revisited bonds came from (``MoleculeRecord.bond_source``)
 BONDS_RDKIT, BONDS_RDKIT_HUECKEL, BONDS_FALLBACK = "rdkit", "rdkit-hueckel", "length-bands"
 
@@ -77,8 +80,9 @@ def determine_bonds(symbols, xyz, charge: int = 0):
     """Bonds, bond orders and formal charges of a molecule from its coordinates by RDKit's
     ``rdDetermineBonds`` (xyz2mol: ``DetermineConnectivity``, then ``DetermineBondOrders`` with the
     molecule's total charge).  Connectivity by RDKit's default (connect-the-dots) first; where no
-    bond orders fit it (strained cages, where a 1-3 distance passes for a bond), connectivity by
-    extended Hueckel theory.  -> (molecule, source) or (None, why no assignment was found)."""
+    bond orders fit it or the result does not sanitise (strained cages, where a 1-3 distance
+    passes for a bond), connectivity by extended Hueckel theory; where neither sanitises, the
+    first assignment found.  -> (molecule, source) or (None, why no assignment was found)."""
     from rdkit import Chem
     from rdkit.Chem import rdDetermineBonds
     from rdkit.Geometry import Point3D
@@ -93,8 +97,15 @@ def determine_bonds(symbols, xyz, charge: int = 0):
     for k in range(n):
         conf.SetAtomPosition(k, Point3D(*map(float, xyz[k])))
     base.AddConformer(conf, assignId=True)
-    why = None
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(n, 3)
+    d2 = ((xyz[:, None, :] - xyz[None, :, :]) ** 2).sum(axis=2) + np.diag(np.full(n, np.inf))
+    close = n > 1 and float(d2.min()) < HUECKEL_MIN_DISTANCE ** 2
+    why = first = None
     for source in (BONDS_RDKIT, BONDS_RDKIT_HUECKEL):
+        if source == BONDS_RDKIT_HUECKEL and close:
+            why = (f"{why}; Hueckel connectivity not tried: two atoms closer than "
+                   f"{HUECKEL_MIN_DISTANCE} A")
+            break
         mol = Chem.Mol(base)
         try:
             if source == BONDS_RDKIT:
@@ -104,10 +115,13 @@ def determine_bonds(symbols, xyz, charge: int = 0):
                     rdDetermineBonds.DetermineConnectivity(mol, useHueckel=True, charge=int(charge))
             rdDetermineBonds.DetermineBondOrders(mol, charge=int(charge), embedChiral=False,
                                                  maxIterations=REVISITED_MAX_ITERATIONS)
-            return mol, source
         except Exception as e:  # noqa: BLE001 - RDKit raises ValueError / RuntimeError / its own
             why = f"{' '.join(str(e).split()) or type(e).__name__}"
-    return None, f"rdDetermineBonds: {why}"
+            continue
+        if _sanitize_smiles(Chem.Mol(mol))[0] is not None:
+            return mol, source
+        first = first or (mol, source)
+    return first or (None, f"rdDetermineBonds: {why}")
 
 
 def _bond_rows(mol):
@@ -142,14 +156,21 @@ def _revisited_graph(mol, symbols, bonds, formal_charges):
     """The revisited protocol's fallback where RDKit finds no bonds from 3D: a ring bond whose
     length lies in the aromatic band becomes an aromatic bond of ``mol`` (in place, so RDKit
     sanitises that graph) and each atom's (aromatic bonds, other valence) must be in the
-    revisited table for its element and formal charge.  -> (per-atom stability, bond rows)."""
-    from .revisited import mark_aromatic, ring_aromatic, stable_atoms
+    revisited table for its element and formal charge.
+    -> (per-atom stability, bond rows, why the first unstable atom is unstable or None)."""
+    from .revisited import atom_tuples, mark_aromatic, ring_aromatic, stable_atoms, why_unstable
 
     rows = bonds.tolist() if hasattr(bonds, "tolist") else list(bonds)
     arom = ring_aromatic(mol, [r[3] for r in rows])
     mark_aromatic(mol, arom)
     rows = [(int(i), int(j), int(o), int(ar)) for (i, j, o, _), ar in zip(rows, arom)]
-    return stable_atoms(symbols, formal_charges, rows), rows
+    ok = stable_atoms(symbols, formal_charges, rows)
+    bad = next((k for k, o in enumerate(ok) if not o), None)
+    why = None
+    if bad is not None:
+        q = 0 if formal_charges is None else int(formal_charges[bad])
+        why = f"unstable atom {bad}: {why_unstable(symbols[bad], q, atom_tuples(len(symbols), rows)[bad])}"
+    return ok, rows, why
 
 
 def score_one(symbols, bonds, protocol="edm", formal_charges=None, xyz=None):
@@ -186,7 +207,7 @@ def score_one(symbols, bonds, protocol="edm", formal_charges=None, xyz=None):
         for b in blist:
             add(b[0], b[1], bt[b[2]])
         if protocol == "revisited":
-            rev, rows = _revisited_graph(mol, symbols, bonds, formal_charges)
+            rev, rows, why = _revisited_graph(mol, symbols, bonds, formal_charges)
             q = [0] * len(symbols) if formal_charges is None else [int(c) for c in formal_charges]
             extra = (fallback, rows, q)
         full, err = _sanitize_smiles(mol)
@@ -197,7 +218,7 @@ def score_one(symbols, bonds, protocol="edm", formal_charges=None, xyz=None):
             if nfrag != 1:
                 return (False, None, full, nfrag, f"disconnected: {nfrag} fragments (the revisited protocol needs one)",
                         rev, extra)
-            return True, full, full, 1, None, rev, extra
+            return True, full, full, 1, why, rev, extra
         if nfrag <= 1:
             # The largest fragment is the molecule itself; re-sanitising the
             # copy gives the same SMILES (checked against EDM's code).
