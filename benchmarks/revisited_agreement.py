@@ -115,8 +115,8 @@ def main(argv=None) -> int:
     m = rep.metrics
     print(f"QM9 {a.split}: {n} molecules, noise {a.noise:g} A; revisited protocol from 3D vs the true bonds")
     print(f"verdict (stable, valid) agreement: {n_agree}/{n} = {100 * n_agree / n:.2f} %")
-    print(f"bonds from 3D: {m['n_bonds_rdkit']} by RDKit rdDetermineBonds ({m['n_bonds_rdkit_hueckel']} with "
-          f"Hueckel connectivity), {m['n_bonds_fallback']} by the length-band fallback")
+    print(f"bonds from 3D: {m['n_bonds_rdkit']} by RDKit rdDetermineBonds ({m['n_bonds_rdkit_radii']} on the "
+          f"covalent-radius retry), {m['n_bonds_fallback']} by the length-band fallback")
     print(f"mol stability from 3D {100 * m['mol_stability']:.2f} %, validity {100 * m['validity']:.2f} %; "
           f"3D scoring took {t_3d:.1f} s")
     if sides:

@@ -76,18 +76,36 @@ def test_bonds_charges_and_aromaticity_come_from_rdkit():
     assert len(ring) == 6
 
 
-def test_strained_cage_takes_hueckel_connectivity_and_is_counted(capfd):
-    """Bicyclo[1.1.1]pentane: RDKit's default connectivity bonds the two bridgeheads (1.9 A apart),
-    no bond orders fit; the Hueckel connectivity finds the true graph.  Counted per run, and the
-    Hueckel code's C-level warnings do not reach the terminal."""
+def test_strained_cage_takes_the_covalent_radius_retry_and_is_counted():
+    """Bicyclo[1.1.1]pentane: RDKit's default connectivity bonds the two bridgeheads (1.9 A apart)
+    and no bond orders fit; the retry with covalent radii finds the true graph.  Counted per run."""
     m = _embedded("C1C2CC1C2")
     P, T, M, _ = _arrays([m])
     rep = evaluate(P, T, M, dataset="geom", protocol="revisited", n_jobs=1)
     r = rep.molecules[0]
-    assert r.bond_source == "rdkit-hueckel" and r.stable and r.valid, r
-    assert rep.metrics["n_bonds_rdkit_hueckel"] == 1 and rep.metrics["n_bonds_rdkit"] == 1
-    assert "with Hueckel connectivity" in rep.table()
-    assert "!!!" not in capfd.readouterr().err
+    assert r.bond_source == "rdkit-radii" and r.stable and r.valid, r
+    assert rep.metrics["n_bonds_rdkit_radii"] == 1 and rep.metrics["n_bonds_rdkit"] == 1
+    assert "1 on the covalent-radius retry" in rep.table()
+
+
+def test_no_input_ends_the_process():
+    """Inputs on which RDKit's extended-Hueckel code ends the process (no valence electrons, too
+    many, atoms at one point) are scored: [H+], H with charge +2, C with charge +4, two atoms at
+    one point, a charged atom with its total charge (the path uses no Hueckel code)."""
+    import subprocess
+    import sys
+
+    code = """
+import numpy as np
+from stomax.evaluate import evaluate
+P = np.array([[[0., 0, 0], [0, 0, 0]]] * 4); P[3, 1] = [0, 0, 1e-9]
+T = np.array([[0, 0], [0, 0], [2, 2], [2, 0]]); M = np.array([[1, 0], [1, 0], [1, 0], [1, 1]], bool)
+FC = np.array([[1, 0], [2, 0], [4, 0], [0, 0]])
+r = evaluate(P, T, M, dataset="geom", protocol="revisited", formal_charges=FC, n_jobs=1)
+print("scored", len(r.molecules))
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and "scored 4" in res.stdout, (res.returncode, res.stdout, res.stderr[-500:])
 
 
 def test_length_bands_are_a_named_counted_fallback(monkeypatch):
@@ -96,11 +114,11 @@ def test_length_bands_are_a_named_counted_fallback(monkeypatch):
     the run counts it (metrics key and a line of the table)."""
     good = _embedded("CCO")
     P, T, M, _ = _arrays([good, good])
-    P[1, 1] = P[1, 0]  # atoms 0 and 1 at one point: no bond orders fit (and no Hueckel: it would crash)
+    P[1, 1] = P[1, 0]  # atoms 0 and 1 at one point: no bond orders fit
     rep = evaluate(P, T, M, dataset="geom", protocol="revisited", n_jobs=1)
     assert rep.molecules[0].bond_source == "rdkit"
     src = rep.molecules[1].bond_source
-    assert src.startswith("length-bands (rdDetermineBonds: ") and "Hueckel connectivity not tried" in src
+    assert src.startswith("length-bands (rdDetermineBonds: ") and src.endswith(")")
     assert rep.metrics["n_bonds_fallback"] == 1
     assert "1 by the length-band fallback" in rep.table()
     assert not rep.molecules[1].stable and rep.molecules[1].reason

@@ -42,38 +42,11 @@ REVISITED_MAX_ATOMS = 300
 #: per-molecule bound on RDKit's bond-order search (``DetermineBondOrders(maxIterations=...)``);
 #: the QM9 test set needs far fewer (none reaches 1,000)
 REVISITED_MAX_ITERATIONS = 100_000
-#: RDKit's extended-Hueckel connectivity is not tried on a molecule with two atoms closer than
-#: this (Angstrom): it crashes the process (SIGSEGV) on atoms at one point (RDKit 2026.09)
-HUECKEL_MIN_DISTANCE = 0.1
+#: the retry's connectivity: RDKit's covalent-radius ("van der Waals") method with this factor on
+#: the radii (tighter than connect-the-dots, which bonds the bridgeheads of strained cages)
+RETRY_COV_FACTOR = 1.1
 #: where a molecule's revisited bonds came from (``MoleculeRecord.bond_source``)
-BONDS_RDKIT, BONDS_RDKIT_HUECKEL, BONDS_FALLBACK = "rdkit", "rdkit-hueckel", "length-bands"
-
-
-class _quiet_stderr:
-    """Silence file descriptor 2 inside the block (RDKit's extended-Hueckel code prints
-    "!!! Warning !!!" lines from C for close atoms; a block around one library call)."""
-
-    def __enter__(self):
-        import os
-        import sys
-
-        try:
-            sys.stderr.flush()
-            self.saved = os.dup(2)
-            null = os.open(os.devnull, os.O_WRONLY)
-            os.dup2(null, 2)
-            os.close(null)
-        except OSError:  # no fd 2 to redirect: run as it is
-            self.saved = None
-        return self
-
-    def __exit__(self, *exc):
-        import os
-
-        if self.saved is not None:
-            os.dup2(self.saved, 2)
-            os.close(self.saved)
-        return False
+BONDS_RDKIT, BONDS_RDKIT_RETRY, BONDS_FALLBACK = "rdkit", "rdkit-radii", "length-bands"
 
 
 def determine_bonds(symbols, xyz, charge: int = 0):
@@ -81,8 +54,10 @@ def determine_bonds(symbols, xyz, charge: int = 0):
     ``rdDetermineBonds`` (xyz2mol: ``DetermineConnectivity``, then ``DetermineBondOrders`` with the
     molecule's total charge).  Connectivity by RDKit's default (connect-the-dots) first; where no
     bond orders fit it or the result does not sanitise (strained cages, where a 1-3 distance
-    passes for a bond), connectivity by extended Hueckel theory; where neither sanitises, the
-    first assignment found.  -> (molecule, source) or (None, why no assignment was found)."""
+    passes for a bond), by covalent radii times :data:`RETRY_COV_FACTOR`; where neither sanitises,
+    the first assignment found.  (RDKit's extended-Hueckel connectivity is not used: it ends the
+    process on a molecule with no valence electrons, e.g. ``[H+]``, or with atoms at one point.)
+    -> (molecule, source) or (None, why no assignment was found)."""
     from rdkit import Chem
     from rdkit.Chem import rdDetermineBonds
     from rdkit.Geometry import Point3D
@@ -97,26 +72,18 @@ def determine_bonds(symbols, xyz, charge: int = 0):
     for k in range(n):
         conf.SetAtomPosition(k, Point3D(*map(float, xyz[k])))
     base.AddConformer(conf, assignId=True)
-    xyz = np.asarray(xyz, dtype=np.float64).reshape(n, 3)
-    d2 = ((xyz[:, None, :] - xyz[None, :, :]) ** 2).sum(axis=2) + np.diag(np.full(n, np.inf))
-    close = n > 1 and float(d2.min()) < HUECKEL_MIN_DISTANCE ** 2
     why = first = None
-    for source in (BONDS_RDKIT, BONDS_RDKIT_HUECKEL):
-        if source == BONDS_RDKIT_HUECKEL and close:
-            why = (f"{why}; Hueckel connectivity not tried: two atoms closer than "
-                   f"{HUECKEL_MIN_DISTANCE} A")
-            break
+    for source in (BONDS_RDKIT, BONDS_RDKIT_RETRY):
         mol = Chem.Mol(base)
         try:
             if source == BONDS_RDKIT:
                 rdDetermineBonds.DetermineConnectivity(mol)
             else:
-                with _quiet_stderr():
-                    rdDetermineBonds.DetermineConnectivity(mol, useHueckel=True, charge=int(charge))
+                rdDetermineBonds.DetermineConnectivity(mol, useVdw=True, covFactor=RETRY_COV_FACTOR)
             rdDetermineBonds.DetermineBondOrders(mol, charge=int(charge), embedChiral=False,
                                                  maxIterations=REVISITED_MAX_ITERATIONS)
         except Exception as e:  # noqa: BLE001 - RDKit raises ValueError / RuntimeError / its own
-            why = f"{' '.join(str(e).split()) or type(e).__name__}"
+            why = why or f"{' '.join(str(e).split()) or type(e).__name__}"
             continue
         if _sanitize_smiles(Chem.Mol(mol))[0] is not None:
             return mol, source

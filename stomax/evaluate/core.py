@@ -54,8 +54,8 @@ class MoleculeRecord:
     full_smiles: str | None = None
     n_fragments: int = 0
     #: revisited protocol only: where the bonds came from — "rdkit" (RDKit's rdDetermineBonds),
-    #: "rdkit-hueckel" (the same with extended-Hueckel connectivity) or "length-bands (why)" (the
-    #: named fallback where RDKit found no bonds); None under the EDM protocol
+    #: "rdkit-radii" (the same, retried with covalent-radius connectivity) or "length-bands (why)"
+    #: (the named fallback where RDKit found no bonds); None under the EDM protocol
     bond_source: str | None = None
 
     def to_dict(self) -> dict:
@@ -122,7 +122,7 @@ class Report:
                 reasons[k] = reasons.get(k, 0) + 1
         if m.get("protocol") == "revisited" and "n_bonds_fallback" in m:
             lines.append(f"  bonds from 3D: {m['n_bonds_rdkit']} by RDKit rdDetermineBonds "
-                         f"({m['n_bonds_rdkit_hueckel']} with Hueckel connectivity), "
+                         f"({m['n_bonds_rdkit_radii']} on the covalent-radius retry), "
                          f"{m['n_bonds_fallback']} by the length-band fallback")
         if reasons:
             lines.append("  invalid molecules by reason:")
@@ -327,11 +327,11 @@ def compute_metrics(records: Sequence[MoleculeRecord], *, dataset: str, protocol
     if reference is not None:
         m["novelty"] = (sum(1 for s in unique if s not in reference) / len(unique)) if unique else 0.0
     if protocol == "revisited":  # where the bonds came from; the fallback is never silent
-        from ._rdkit import BONDS_FALLBACK, BONDS_RDKIT, BONDS_RDKIT_HUECKEL
+        from ._rdkit import BONDS_FALLBACK, BONDS_RDKIT, BONDS_RDKIT_RETRY
 
         src = [r.bond_source or "" for r in records]
-        m["n_bonds_rdkit"] = sum(s in (BONDS_RDKIT, BONDS_RDKIT_HUECKEL) for s in src)
-        m["n_bonds_rdkit_hueckel"] = sum(s == BONDS_RDKIT_HUECKEL for s in src)
+        m["n_bonds_rdkit"] = sum(s in (BONDS_RDKIT, BONDS_RDKIT_RETRY) for s in src)
+        m["n_bonds_rdkit_radii"] = sum(s == BONDS_RDKIT_RETRY for s in src)
         m["n_bonds_fallback"] = sum(s.startswith(BONDS_FALLBACK) for s in src)
     m.update({
         "n_molecules": M, "n_atoms": n_atoms, "n_stable_molecules": n_stable,
