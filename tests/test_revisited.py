@@ -93,6 +93,25 @@ def _reference():
     return compute_molecules_stability
 
 
+def _arrays(mols, decoder=None):
+    """Padded (positions, type indices, mask, formal charges); -1 for an element the decoder lacks."""
+    from stomax.evaluate.tables import GEOM_DECODER
+
+    decoder = GEOM_DECODER if decoder is None else decoder
+    N = max(m.GetNumAtoms() for m in mols)
+    P = np.zeros((len(mols), N, 3))
+    T = np.zeros((len(mols), N), dtype=np.int64)
+    FC = np.zeros_like(T)
+    M = np.zeros((len(mols), N), dtype=bool)
+    for k, m in enumerate(mols):
+        n = m.GetNumAtoms()
+        P[k, :n] = m.GetConformer().GetPositions()
+        T[k, :n] = [decoder.index(a.GetSymbol()) if a.GetSymbol() in decoder else -1 for a in m.GetAtoms()]
+        FC[k, :n] = [a.GetFormalCharge() for a in m.GetAtoms()]
+        M[k, :n] = True
+    return P, T, M, FC
+
+
 def _ref_verdict(fn, mol):
     from rdkit import Chem
 
@@ -158,17 +177,7 @@ def test_3d_path_agrees_with_the_reference_on_its_own_bonds(tmp_path):
         if AllChem.EmbedMolecule(m, randomSeed=0) != 0:
             continue
         mols3d.append(m)
-    N = max(m.GetNumAtoms() for m in mols3d)
-    P = np.zeros((len(mols3d), N, 3))
-    T = np.zeros((len(mols3d), N), dtype=np.int64)
-    FC = np.zeros_like(T)
-    M = np.zeros((len(mols3d), N), dtype=bool)
-    for k, m in enumerate(mols3d):
-        n = m.GetNumAtoms()
-        P[k, :n] = m.GetConformer().GetPositions()
-        T[k, :n] = [GEOM_DECODER.index(a.GetSymbol()) for a in m.GetAtoms()]
-        FC[k, :n] = [a.GetFormalCharge() for a in m.GetAtoms()]
-        M[k, :n] = True
+    P, T, M, FC = _arrays(mols3d)
     rep = evaluate(P, T, M, dataset="geom", protocol="revisited", formal_charges=FC)
     write_sdf(tmp_path / "rev.sdf", rep, P, T, M, FC)
     back = list(Chem.SDMolSupplier(str(tmp_path / "rev.sdf"), sanitize=False, removeHs=False))

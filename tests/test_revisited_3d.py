@@ -11,9 +11,9 @@ from click.testing import CliRunner
 from stomax.evaluate import evaluate
 from stomax.evaluate import _rdkit
 from stomax.evaluate.revisited import atom_tuples, score_mol
-from stomax.evaluate.tables import GEOM_DECODER, QM9_DECODER
+from stomax.evaluate.tables import QM9_DECODER
 
-from test_revisited import _ref_verdict, _reference
+from test_revisited import _arrays, _ref_verdict, _reference
 
 
 def _embedded(smiles, seed=0):
@@ -26,22 +26,6 @@ def _embedded(smiles, seed=0):
     else:
         m.AddConformer(Chem.Conformer(1), assignId=True)
     return m
-
-
-def _arrays(mols, decoder=GEOM_DECODER):
-    """Padded (positions, type indices, mask, formal charges); -1 for an element the decoder lacks."""
-    N = max(m.GetNumAtoms() for m in mols)
-    P = np.zeros((len(mols), N, 3))
-    T = np.zeros((len(mols), N), dtype=np.int64)
-    FC = np.zeros_like(T)
-    M = np.zeros((len(mols), N), dtype=bool)
-    for k, m in enumerate(mols):
-        n = m.GetNumAtoms()
-        P[k, :n] = m.GetConformer().GetPositions()
-        T[k, :n] = [decoder.index(a.GetSymbol()) if a.GetSymbol() in decoder else -1 for a in m.GetAtoms()]
-        FC[k, :n] = [a.GetFormalCharge() for a in m.GetAtoms()]
-        M[k, :n] = True
-    return P, T, M, FC
 
 
 def _sdf(path, mols):

@@ -11,10 +11,12 @@ these are single bonds, as EDM gives RDKit) and, as SDF properties:
   the unstable atoms as ``index:element`` (0-based atom indices; absent when stable),
 * ``stomax_dataset``, ``stomax_protocol``.
 
-Under the revisited protocol the bonds it counts as aromatic are written as aromatic bonds (SDF
-bond type 4) and formal charges are set on the atoms, so the reference's own
+Under the revisited protocol the graph it scored is written — RDKit's bonds from 3D (or the
+length-band fallback's), aromatic bonds as SDF bond type 4, the formal charges RDKit assigned —
+so the reference's own
 ``compute_molecule_stability.py --sdf`` reads the same graph and gives the same stability.  Non-finite coordinates are written
-as 0 (the reason says so); an element the decoder lacks is written as a dummy atom ``*``.
+as 0 (the reason says so); an element the decoder lacks is written as a dummy atom ``*``
+(without a charge, which RDKit cannot write on a dummy atom; the reason names the element's index).
 
 ``write_png`` draws the first molecules (hydrogens shown in their heavy atom's label, as NH2, OH, except
 those that are unstable or not bound to exactly one heavy atom, which are drawn as atoms), unstable atoms highlighted, each legend ``#index stable|unstable,

@@ -9,7 +9,12 @@ The rule, as defined there: for each atom count its aromatic bonds ``a`` and sum
 its other bonds ``v`` (hydrogens are atoms of the graph, so ``v`` includes them); the atom is
 stable iff ``(a, v)`` is listed for its element and formal charge in the valency table below.
 An element or charge state the table lacks is unstable.  A molecule is stable iff all its atoms
-are; it is valid iff RDKit sanitises it and it is one fragment.
+are; it is valid iff RDKit sanitises it and it is one fragment.  A dummy atom (atomic number 0)
+is skipped, as the reference skips it; a quadruple bond adds 4 to ``v``.
+
+The reference reads the bonds of an SDF; from 3D coordinates stomax takes them from RDKit's
+``rdDetermineBonds`` (:func:`stomax.evaluate._rdkit.determine_bonds`), with a named, counted
+length-band fallback where RDKit finds no assignment.
 
 :data:`VALENCE_TUPLES` is that table (``geom_drugs_h_tuple_valencies``, derived by the authors
 from the cleaned GEOM-Drugs set), carried over as data.  The functions here are stomax's own.
