@@ -23,10 +23,19 @@ import os
 import re
 import secrets
 import time
+import tokenize
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Any, Iterator
 
 from .errors import OutputError
+
+#: what reading a damaged .npz can raise: a broken zip or deflate stream, a truncated member,
+#: and an .npy header with corrupt bytes (numpy parses it as a Python literal: TokenError,
+#: SyntaxError)
+NPZ_READ_ERRORS = (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError, KeyError,
+                   tokenize.TokenError, SyntaxError)
 
 TMP_TAG = ".stomax-tmp-"
 #: ``.<name>.stomax-tmp-<pid>-<hex><suffix>``

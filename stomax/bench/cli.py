@@ -8,6 +8,7 @@ from __future__ import annotations
 import click
 
 from ..errors import StomaxError
+from .executors import RAY_TIMEOUT
 from .runner import (DEFAULT_BATCH_SIZE, DEFAULT_N_SAMPLES, DEFAULT_SAMPLERS, DEFAULT_STEPS,
                      MOLECULES_DRAWN, render_report, run_bench)
 
@@ -36,6 +37,28 @@ def _fail(exc: Exception):
     from .._io import error_line
 
     raise click.ClickException(error_line(exc)) from exc
+
+
+def given_command(ctx: click.Context) -> list[str]:
+    """``stomax bench`` and the options given on the command line (or by environment), as
+    words: the command that reruns (resumes) this run."""
+    from click.core import ParameterSource
+
+    words = ["stomax", "bench"]
+    for param in ctx.command.params:
+        if not isinstance(param, click.Option) or ctx.get_parameter_source(param.name) not in (
+                ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT):
+            continue
+        value = ctx.params[param.name]
+        if param.is_flag:
+            if param.secondary_opts and not value:
+                words.append(param.secondary_opts[0])
+            elif value:
+                words.append(param.opts[0])
+            continue
+        for v in (value if param.multiple else (value,)):
+            words += [param.opts[0], str(v)]
+    return words
 
 
 @click.group("bench", invoke_without_command=True, epilog=_EPILOG,
@@ -82,7 +105,13 @@ def _fail(exc: Exception):
 @click.option("--ray-address", default=None, help="Ray cluster to join [default: $RAY_ADDRESS, "
                                                    "else a local Ray].")
 @click.option("--ray-num-cpus", type=click.IntRange(min=1), default=None,
-              help="CPUs of a local Ray started for this run.")
+              help="Start a private local Ray with this many CPUs for this run (even where a "
+                   "cluster already runs on this machine); ignored, with a line saying so, "
+                   "with --ray-address.")
+@click.option("--ray-timeout", type=click.FloatRange(min=0.1), default=RAY_TIMEOUT, show_default=True,
+              metavar="SECONDS",
+              help="Give up (one line: what is safe on disk and the command that resumes) when "
+                   "the Ray cluster's head stops answering for this long.")
 @click.option("--plugin", "plugins", multiple=True, metavar="MODULE|FILE.py",
               help="Load an extra stomax plugin (adapter or sampler) that is not installed.")
 @click.option("--molecules/--no-molecules", "write_mols", default=True, show_default=True,
@@ -95,7 +124,7 @@ def _fail(exc: Exception):
 @click.pass_context
 def bench_command(ctx, models, checkouts, samplers, params, steps, n_samples, seeds, batch_size,
                   shard_size, out, dataset, protocol, novelty, data_row, executor, device, threads, ray_address,
-                  ray_num_cpus, plugins, write_mols, png_molecules, report_only, progress):
+                  ray_num_cpus, ray_timeout, plugins, write_mols, png_molecules, report_only, progress):
     """Benchmark samplers on a trained model: the paper's table (and Fig. 1 for
     interpolation sweeps), from resumable shards.
 
@@ -116,8 +145,9 @@ def bench_command(ctx, models, checkouts, samplers, params, steps, n_samples, se
                   n_samples=n_samples, seeds=seeds, batch_size=batch_size, shard_size=shard_size,
                   out=out, dataset=dataset, protocol=protocol, executor=executor,
                   device=_device(device), threads=threads, plugins=plugins, ray_address=ray_address,
-                  ray_num_cpus=ray_num_cpus, novelty=novelty, data_row=data_row,
-                  molecules=png_molecules if write_mols else None, progress=progress, echo=click.echo)
+                  ray_num_cpus=ray_num_cpus, ray_timeout=ray_timeout, novelty=novelty, data_row=data_row,
+                  molecules=png_molecules if write_mols else None, progress=progress, echo=click.echo,
+                  command=given_command(ctx))
     except BrokenPipeError:
         raise
     except (StomaxError, OSError) as exc:

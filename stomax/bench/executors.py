@@ -7,9 +7,11 @@ there is no scheduler of our own beyond Ray's.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 from typing import Callable, Sequence
 
+from ..errors import StomaxError
 from .grid import BenchConfigError
 
 EXECUTORS = ("local", "ray")
@@ -84,33 +86,88 @@ RAY_ADDRESS_HINT = ("start the cluster (ray start --head) or fix --ray-address /
                     "'auto' joins the cluster started on this machine")
 #: seconds to wait for a --ray-address to answer before giving up ($STOMAX_RAY_CONNECT_TIMEOUT)
 RAY_CONNECT_TIMEOUT = 10.0
+#: --ray-timeout: seconds the cluster's head (GCS) may stay unreachable during a run
+RAY_TIMEOUT = 30.0
+RAY_TOKEN_HINT = ("copy the cluster's token (`ray get-auth-token` on the head node) to "
+                  "~/.ray/auth_token on this machine, or point RAY_AUTH_TOKEN_PATH at it (or set "
+                  "RAY_AUTH_TOKEN); RAY_AUTH_MODE=disabled only joins a cluster started with it")
+#: the HTTP/2 client preface and an empty SETTINGS frame: a Ray head (GCS, gRPC) answers with
+#: a SETTINGS frame of its own
+_H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"
 
 
-def check_ray_address(address: str, timeout: float | None = None) -> None:
-    """Refuse, within ``timeout`` seconds, a ``HOST:PORT`` (or ``ray://HOST:PORT``) where nothing
-    listens, instead of letting Ray retry for a long time.  ``auto`` / ``local`` pass: Ray
-    resolves them (and fails fast when there is no local cluster)."""
-    import socket
+class BenchRayError(StomaxError, RuntimeError):
+    """The Ray cluster cannot be used, or failed under a run (the message says what died, what
+    is safe on disk and how to resume)."""
 
+
+class RayFailure(Exception):
+    """Raised by :func:`run_ray` when Ray fails under a run; ``what`` says what died.  The
+    runner turns it into a :class:`BenchRayError` counting the shards safe on disk."""
+
+    def __init__(self, what: str):
+        super().__init__(what)
+        self.what = what
+
+
+def _connect_timeout(timeout: float | None) -> float:
+    if timeout is None:
+        timeout = float(os.environ.get("STOMAX_RAY_CONNECT_TIMEOUT") or RAY_CONNECT_TIMEOUT)
+    return timeout
+
+
+def _host_port(address: str) -> tuple[str, int] | None:
     text = str(address).strip()
     if text in ("auto", "local") or not text or ("://" in text and not text.startswith("ray://")):
-        return
+        return None
     hostport = text.split("://", 1)[-1].rstrip("/")
     host, sep, port = hostport.rpartition(":")
     if not sep or not port.isdigit():
         raise BenchConfigError(f"--ray-address {address}: expected HOST:PORT (e.g. 10.0.0.5:6379), "
                                "ray://HOST:PORT or auto")
-    if timeout is None:
-        timeout = float(os.environ.get("STOMAX_RAY_CONNECT_TIMEOUT") or RAY_CONNECT_TIMEOUT)
+    return host.strip("[]"), int(port)
+
+
+def check_ray_address(address: str, timeout: float | None = None) -> None:
+    """Refuse, within ``timeout`` seconds, a ``HOST:PORT`` (or ``ray://HOST:PORT``) where nothing
+    listens, or where what listens does not speak gRPC (HTTP/2) as a Ray head does, instead of
+    letting Ray retry for many minutes.  ``auto`` / ``local`` pass: Ray resolves them (and
+    fails fast when there is no local cluster)."""
+    import socket
+    import time
+
+    hp = _host_port(address)
+    if hp is None:
+        return
+    timeout = _connect_timeout(timeout)
+    deadline = time.monotonic() + timeout
     try:
-        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
-            pass
+        sock = socket.create_connection(hp, timeout=timeout)
     except socket.timeout:
         raise BenchConfigError(f"--ray-address {address}: no answer within {timeout:g} s; "
                                f"{RAY_ADDRESS_HINT}") from None
     except OSError as exc:
         raise BenchConfigError(f"--ray-address {address}: cannot connect ({exc.strerror or exc}); "
                                f"{RAY_ADDRESS_HINT}") from None
+    reply = b""
+    with sock:
+        try:
+            sock.sendall(_H2_PREFACE)
+            while len(reply) < 9 and time.monotonic() < deadline:
+                sock.settimeout(max(0.05, deadline - time.monotonic()))
+                chunk = sock.recv(9 - len(reply))
+                if not chunk:
+                    break
+                reply += chunk
+        except OSError:
+            pass
+    if len(reply) < 9 or reply[3] != 0x04:  # frame type SETTINGS
+        seen = (f"it answered {reply[:24]!r}" if reply else
+                f"it sent nothing back within {timeout:g} s" if time.monotonic() >= deadline
+                else "it closed the connection")
+        raise BenchConfigError(f"--ray-address {address}: a server listens there but it is not a Ray "
+                               f"cluster's head ({seen}; a Ray head answers gRPC); give the head's GCS "
+                               "address (`ray start --head` prints it; port 6379 by default)")
 
 
 def import_ray():
@@ -121,58 +178,218 @@ def import_ray():
     return ray
 
 
-def run_ray(tasks: Sequence[dict], *, plugins: Sequence[str] = (), address: str | None = None,
-            num_cpus: int | None = None, progress: bool = True,
-            on_done: Callable[[dict], None] | None = None) -> list[dict]:
-    """Run ``tasks`` as Ray tasks.  Connects to ``address`` (or ``RAY_ADDRESS``) when given,
-    else starts a local Ray with ``num_cpus``.  Workers return their samples and this process
-    writes the shards, as they finish; those finished before an error or a kill stay on disk."""
+def _running_cluster() -> str | None:
+    """The address of a Ray cluster recorded on this machine (what ``ray.init()`` would join),
+    or None."""
+    try:
+        from ray._private.services import canonicalize_bootstrap_address
+
+        return canonicalize_bootstrap_address(None)
+    except Exception:  # noqa: BLE001 - private helper; without it we only cannot say which
+        return None
+
+
+def _is_auth_error(exc: BaseException, ray) -> bool:
+    auth = getattr(ray.exceptions, "AuthenticationError", None)
+    text = str(exc).lower()
+    return (auth is not None and isinstance(exc, auth)) or "authentication" in text or "unauthenticated" in text
+
+
+@contextlib.contextmanager
+def ray_session(address: str | None = None, num_cpus: int | None = None, *,
+                echo: Callable[[str], None] = print, timeout: float | None = None):
+    """Join (or start) the Ray this run samples on, for the block; yields a one-word-plus
+    description of it.  Everything that can be refused is refused here, before the run writes
+    anything into ``--out``:
+
+    * ``address`` (or ``$RAY_ADDRESS``) given: it must answer as a Ray head within
+      ``timeout`` seconds (:func:`check_ray_address`); ``num_cpus`` is ignored (the cluster's
+      CPUs are its own), with a line saying so;
+    * no address and ``num_cpus``: a private local Ray with that many CPUs, even where a
+      cluster already runs on this machine;
+    * neither: the cluster running on this machine when there is one (a line names it), else a
+      local Ray;
+    * a cluster that needs an authentication token this process lacks: one line naming the
+      settings.
+
+    A Ray this process joined before (``ray.init`` by the caller) is used as it is."""
+    ray = import_ray()
+    if ray.is_initialized():
+        echo("using the Ray this process has already joined")
+        yield "ray"
+        return
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    kw: dict = {"include_dashboard": False, "log_to_driver": True}
+    if address is not None:
+        check_ray_address(address, timeout)
+        if num_cpus is not None:
+            echo(f"--ray-num-cpus {num_cpus} ignored: joining the Ray cluster at {address}, which has "
+                 "its own CPUs (leave out --ray-address for a private local Ray of that size)")
+        where = f"the Ray cluster at {address}"
+    elif num_cpus is not None:
+        running = _running_cluster()
+        address, kw["num_cpus"] = "local", int(num_cpus)
+        where = f"a private local Ray with {num_cpus} CPU(s)"
+        echo(f"starting {where}" + (f" (the cluster already running on this machine at {running} is "
+                                    "left alone; --ray-address auto joins it)" if running else ""))
+    else:
+        running = _running_cluster()
+        if running:
+            echo(f"joining the Ray cluster already running on this machine at {running} "
+                 "(--ray-num-cpus N starts a private local Ray instead)")
+            where = f"the Ray cluster at {running}"
+        else:
+            where = "a local Ray"
+    saved = {k: os.environ.get(k) for k in _RAY_ENV}
+    try:
+        # Ray's own GCS reconnect deadline (default 60 s, then it ends the process) must not
+        # beat --ray-timeout: stomax's watchdog gives up first, with its one line
+        os.environ.update({k: v for k, v in _RAY_ENV.items() if saved[k] is None})
+        ray.init(address=address, **kw)
+    except Exception as exc:  # noqa: BLE001 - every failed join is one line
+        if _is_auth_error(exc, ray):
+            raise BenchRayError(f"{where} requires token authentication and this process has no valid "
+                                f"token: {RAY_TOKEN_HINT}") from exc
+        detail = f"{type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''}"
+        if address not in (None, "local"):
+            raise BenchConfigError(f"--ray-address {address}: could not join the Ray cluster "
+                                   f"({detail}); {RAY_ADDRESS_HINT}") from exc
+        raise BenchConfigError(f"could not start {where} ({detail}); run with --executor local") from exc
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+    try:
+        yield where
+    finally:
+        _shutdown(ray)
+
+
+#: set for ray.init when the user has not: Ray's own GCS deadline, above any --ray-timeout we use
+_RAY_ENV = {"RAY_gcs_rpc_server_reconnect_timeout_s": "600"}
+
+
+def _shutdown(ray, wait: float = 10.0) -> None:
+    """``ray.shutdown()``, bounded: with the head gone it can hang on its last RPCs."""
+    import threading
+
+    t = threading.Thread(target=ray.shutdown, name="stomax-ray-shutdown", daemon=True)
+    t.start()
+    t.join(wait)
+
+
+def _first_line(exc: BaseException, limit: int = 200) -> str:
+    text = str(exc).strip()
+    line = next((ln.strip() for ln in text.splitlines() if ln.strip()), "")
+    return line if len(line) <= limit else line[:limit - 3] + "..."
+
+
+def describe_ray_failure(exc: BaseException, ray) -> str:
+    """What died, in words, for a Ray exception met while waiting for shards."""
+    ex = ray.exceptions
+    name = type(exc).__name__
+    checks = [("LocalRayletDiedError", "this machine's Ray node (its raylet) died"),
+              ("NodeDiedError", "a Ray node died"),
+              ("WorkerCrashedError", "a Ray worker process died (killed, or out of memory) and the "
+                                     "task's retries ran out"),
+              ("OwnerDiedError", "the process that owned a shard's result died"),
+              ("ObjectReconstructionFailedError", "a shard's result was lost with its node and could "
+                                                  "not be rebuilt"),
+              ("ObjectLostError", "a shard's result was lost (the node holding it died)"),
+              ("ObjectFetchTimedOutError", "a shard's result could not be fetched from its node"),
+              ("TaskCancelledError", "a shard's task was cancelled"),
+              ("RaySystemError", "Ray failed"),
+              ("RayTaskError", "a shard failed in a Ray worker")]
+    for cls_name, words in checks:
+        cls = getattr(ex, cls_name, None)
+        if cls is not None and isinstance(exc, cls):
+            if cls_name == "RayTaskError":
+                cause = getattr(exc, "cause", None)
+                if cause is not None:
+                    return f"{words} ({type(cause).__name__}: {_first_line(cause)})"
+            return f"{words} ({name}: {_first_line(exc)})"
+    return f"Ray failed ({name}: {_first_line(exc)})"
+
+
+def _gcs_answers(address: str | None, timeout: float = 2.0) -> bool:
+    """Whether the head's GCS accepts a TCP connection (None: unknown address, say yes)."""
+    import socket
+
+    hp = _host_port(address) if address else None
+    if hp is None:
+        return True
+    try:
+        with socket.create_connection(hp, timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+def run_ray(tasks: Sequence[dict], *, plugins: Sequence[str] = (), progress: bool = True,
+            timeout: float = RAY_TIMEOUT, on_done: Callable[[dict], None] | None = None,
+            poll: float = 1.0) -> list[dict]:
+    """Run ``tasks`` as Ray tasks on the Ray this process has joined (:func:`ray_session`).
+    Workers return their samples and this process writes the shards as they finish; those
+    finished before an error or a kill stay on disk.  Ray failing under the run (a node, its
+    raylet, a worker or a result lost after Ray's own retries; the head unreachable for
+    ``timeout`` seconds) raises :class:`RayFailure`; a stomax error in a worker is raised as it
+    is."""
+    import time
+
     from .worker import store_shard
 
     ray = import_ray()
-    started_here = False
-    if not ray.is_initialized():
-        address = address or os.environ.get("RAY_ADDRESS") or None
-        kw = {"include_dashboard": False, "log_to_driver": True}
-        if address is None and num_cpus is not None:
-            kw["num_cpus"] = int(num_cpus)
-        if address is not None:
-            check_ray_address(address)
-        try:
-            ray.init(address=address, **kw)
-        except (ConnectionError, RuntimeError, ValueError, TimeoutError) as exc:
-            raise BenchConfigError(f"--ray-address {address}: could not join the Ray cluster "
-                                   f"({type(exc).__name__}: {exc}); {RAY_ADDRESS_HINT}"
-                                   if address else f"could not start a local Ray ({type(exc).__name__}: "
-                                   f"{exc}); run with --executor local") from exc
-        started_here = True
+    try:
+        gcs = ray.get_runtime_context().gcs_address
+    except Exception:  # noqa: BLE001
+        gcs = None
     try:
         gpus = float(ray.cluster_resources().get("GPU", 0))
-        if gpus >= 1:
-            remote = ray.remote(num_gpus=1, num_cpus=1)(_ray_worker)
-            device = "cuda"
-        else:
-            remote = ray.remote(num_cpus=1)(_ray_worker)
-            device = "cpu"
-        pending = {remote.remote(dict(t), list(plugins), device): t for t in tasks}
-        manifests = []
-        with _bar(sum(t["ref"]["count"] for t in tasks), f"sampling (ray, {device})", progress) as bar:
-            try:
-                while pending:
-                    ready, _ = ray.wait(list(pending), num_returns=1)
-                    for r in ready:
-                        t = pending.pop(r)
+    except Exception as exc:  # noqa: BLE001
+        raise RayFailure(describe_ray_failure(exc, ray)) from exc
+    if gpus >= 1:
+        remote = ray.remote(num_gpus=1, num_cpus=1)(_ray_worker)
+        device = "cuda"
+    else:
+        remote = ray.remote(num_cpus=1)(_ray_worker)
+        device = "cpu"
+    pending = {remote.remote(dict(t), list(plugins), device): t for t in tasks}
+    manifests = []
+    with _bar(sum(t["ref"]["count"] for t in tasks), f"sampling (ray, {device})", progress) as bar:
+        try:
+            lost_since = None
+            while pending:
+                try:
+                    ready, _ = ray.wait(list(pending), num_returns=1, timeout=poll)
+                except ray.exceptions.RayError as exc:
+                    raise RayFailure(describe_ray_failure(exc, ray)) from exc
+                if not ready:
+                    if _gcs_answers(gcs, min(2.0, max(0.2, timeout / 4))):
+                        lost_since = None
+                    else:
+                        lost_since = lost_since or time.monotonic()
+                        if time.monotonic() - lost_since >= timeout:
+                            pending.clear()  # nothing to cancel on a head that is gone
+                            raise RayFailure(f"the Ray cluster's head (GCS at {gcs}) stopped answering "
+                                             f"for {timeout:g} s (--ray-timeout)")
+                    continue
+                for r in ready:
+                    t = pending.pop(r)
+                    try:
                         arrays, manifest = ray.get(r)
-                        m = store_shard(t, arrays, manifest)
-                        bar.update(t["ref"]["count"])
-                        manifests.append(m)
-                        if on_done is not None:
-                            on_done(m)
-            except BaseException:
-                for r in pending:
+                    except ray.exceptions.RayError as exc:
+                        cause = getattr(exc, "cause", None)
+                        if isinstance(cause, StomaxError):
+                            raise cause from None
+                        raise RayFailure(describe_ray_failure(exc, ray)) from exc
+                    m = store_shard(t, arrays, manifest)
+                    bar.update(t["ref"]["count"])
+                    manifests.append(m)
+                    if on_done is not None:
+                        on_done(m)
+        except BaseException:
+            for r in pending:
+                with contextlib.suppress(Exception):
                     ray.cancel(r, force=True)
-                raise
-        return manifests
-    finally:
-        if started_here:
-            ray.shutdown()
+            raise
+    return manifests

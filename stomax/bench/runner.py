@@ -2,8 +2,10 @@
 tables and figure), used by the command line and callable from Python."""
 from __future__ import annotations
 
+import contextlib
 import io
 import os
+import shlex
 import tempfile
 from pathlib import Path
 from typing import Callable, Sequence
@@ -12,7 +14,8 @@ from .._log import upstream_output
 from ..errors import StomaxError
 from .evaluation import training_sample_row
 from .evaluation import evaluate_cell
-from .executors import EXECUTORS, check_ray_address, import_ray, run_local, run_ray
+from .executors import (EXECUTORS, RAY_TIMEOUT, BenchRayError, RayFailure, import_ray, ray_session, run_local,
+                        run_ray)
 from .grid import BenchConfigError, expand, parse_param, parse_samplers, parse_seeds, parse_steps
 from .plan import DEFAULT_SHARD_SIZE, BenchPlan, parse_model, plan_from_record, unique_labels
 from .plots import draw_interpolation
@@ -68,20 +71,40 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
               shard_size: int | None = None, out: str | Path | None = None,
               dataset: str | None = None, protocol: str = "edm", executor: str = "local",
               device: str = "cpu", plugins: Sequence[str] = (), ray_address: str | None = None,
-              ray_num_cpus: int | None = None, threads: int | None = 1,
+              ray_num_cpus: int | None = None, ray_timeout: float = RAY_TIMEOUT, threads: int | None = 1,
               novelty: bool = False, data_row: bool = True, molecules: int = MOLECULES_DRAWN,
-              progress: bool = True, echo: Callable[[str], None] = print) -> dict:
+              progress: bool = True, echo: Callable[[str], None] = print,
+              command: Sequence[str] | None = None) -> dict:
     """Run (or resume) a bench and write its reports.  Returns ``{"out", "rows", "markdown",
     "figures", "sampled", "reused"}``.  ``molecules``: write ``OUT/molecules/<row>.sdf`` and a
-    PNG of the first ``molecules`` molecules per row (0: the SDF only, None: neither)."""
+    PNG of the first ``molecules`` molecules per row (0: the SDF only, None: neither).
+    ``command``: the command line that started the run (without ``--out``), quoted back as the
+    command that resumes when Ray fails under it."""
     if executor not in EXECUTORS:
         raise BenchConfigError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
-    if executor == "ray":
-        import_ray()  # fail early, with the install hint
-        if ray_address or os.environ.get("RAY_ADDRESS"):
-            check_ray_address(ray_address or os.environ["RAY_ADDRESS"])  # before any model loads
     if batch_size < 1:
         raise BenchConfigError(f"--batch-size must be >= 1, got {batch_size}")
+    if executor == "ray":
+        import_ray()  # fail early, with the install hint
+    with contextlib.ExitStack() as session:
+        if executor == "ray":  # joined (or refused) before any model loads or --out is written
+            session.enter_context(ray_session(ray_address, ray_num_cpus, echo=echo))
+        n_todo, reused, root = _plan_and_sample(
+            model=model, checkout=checkout, samplers=samplers, params=params, steps=steps, n_samples=n_samples,
+            seeds=seeds, batch_size=batch_size, shard_size=shard_size, out=out, dataset=dataset,
+            executor=executor, device=device, plugins=plugins, ray_timeout=ray_timeout, threads=threads,
+            progress=progress, echo=echo, command=command)
+    result = render_report(root, protocol=protocol, novelty=novelty, data_row=data_row,
+                           molecules=molecules, progress=progress, echo=echo)
+    result.update(sampled=n_todo, reused=reused)
+    return result
+
+
+def _plan_and_sample(*, model, checkout, samplers, params, steps, n_samples, seeds, batch_size, shard_size,
+                     out, dataset, executor, device, plugins, ray_timeout, threads, progress, echo,
+                     command) -> tuple[int, int, Path]:
+    """Load the models, plan the shards, claim ``out`` and sample what is not done yet;
+    returns (shards sampled, shards reused, the output directory)."""
     load_plugins(plugins)
     set_threads(threads, device)
     cells = expand(parse_samplers(samplers), [parse_param(p) for p in params], parse_steps(steps))
@@ -124,6 +147,14 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
             raise BenchConfigError(f"the models are trained on different datasets ({', '.join(sorted(datasets))}); "
                                    "bench them in separate runs")
         dataset = datasets.pop()
+    else:
+        for lab in labels:
+            trained = infos[lab].get("dataset")
+            if trained and _dataset_family(trained) != _dataset_family(dataset):
+                raise BenchConfigError(
+                    f"--dataset {dataset}: --model {lab} is trained on {trained}, so its molecules would be "
+                    f"scored against the wrong dataset; leave out --dataset (the model's own is used) or "
+                    f"bench a model trained on {dataset}")
 
     out_dir = Path(out) if out is not None else None
     existing = Store(out_dir).read_run() if out_dir is not None else None
@@ -169,12 +200,32 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
                         run_local(tasks, adapter, obj, progress=progress, labels=row_labels)
             else:
                 del loaded
-                run_ray([t for tasks in todo for t in tasks], plugins=list(plugins), address=ray_address,
-                        num_cpus=ray_num_cpus, progress=progress)
-    result = render_report(store.root, protocol=protocol, novelty=novelty, data_row=data_row,
-                           molecules=molecules, progress=progress, echo=echo)
-    result.update(sampled=n_todo, reused=reused)
-    return result
+                try:
+                    run_ray([t for tasks in todo for t in tasks], plugins=list(plugins), progress=progress,
+                            timeout=ray_timeout)
+                except RayFailure as exc:
+                    refs = [ref for _, _, key in plan.rows() for ref in plan.shards_of_key(key)]
+                    safe = sum(store.is_done(ref, run_hash) for ref in refs)
+                    raise BenchRayError(f"{exc.what}; {safe} of {len(refs)} shard(s) are safe on disk in "
+                                        f"{store.root}; resume with: {resume_command(command, store.root)}"
+                                        ) from exc
+    return n_todo, reused, store.root
+
+
+def _dataset_family(name: str) -> str:
+    """The evaluator a dataset name means: ``geom`` for GEOM-Drugs, ``qm9`` for QM9 and its
+    halves (EDM's ``qm9_second_half``)."""
+    return "geom" if "geom" in str(name).lower() else "qm9"
+
+
+def resume_command(command: Sequence[str] | None, out: Path) -> str:
+    """The command line that resumes a run in ``out``."""
+    if not command:
+        return f"the same stomax bench command with --out {shlex.quote(str(out))}"
+    words = list(command)
+    if "--out" not in words and not any(w.startswith("--out=") for w in words):
+        words += ["--out", str(out)]
+    return shlex.join(words)
 
 
 def _printed(text: str) -> list[str]:

@@ -27,15 +27,13 @@ import datetime as _dt
 import json
 import os
 import re
-import zipfile
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
 
-from .._io import (atomic_path, clean_temporaries, os_error_message, set_aside, sha256_file,  # noqa: F401
+from .._io import (NPZ_READ_ERRORS, atomic_path, clean_temporaries, os_error_message, set_aside, sha256_file,  # noqa: F401
                    utc_stamp, write_json_atomic, write_text_atomic)
 from ..errors import OutputError, StomaxError
 from .grid import canonical, canonical_json
@@ -103,7 +101,7 @@ def read_molecules_npz(path: Path) -> dict:
     try:
         with np.load(path, allow_pickle=False) as z:
             out = {k: z[k] for k in ARRAY_KEYS if k in z.files}
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as exc:
+    except NPZ_READ_ERRORS as exc:
         raise BenchStoreError(f"{path}: unreadable ({type(exc).__name__}: {exc}); {RESAMPLE_HINT}") from exc
     missing = [k for k in ARRAY_KEYS[:3] if k not in out]
     if missing:
@@ -265,6 +263,12 @@ class Store:
                 return f"{npz.name} does not match the sha256 its manifest records"
         except OSError as exc:
             return f"{npz.name} is unreadable ({exc.strerror or exc})"
+        try:  # damaged before its manifest recorded it: a sound checksum of unreadable samples
+            arrays = read_molecules_npz(npz)
+        except BenchStoreError as exc:
+            return f"{npz.name} is unreadable ({exc.__cause__.__class__.__name__ if exc.__cause__ else exc})"
+        if len(arrays["positions"]) != ref.count:
+            return f"{npz.name} holds {len(arrays['positions'])} molecules, its name says {ref.count}"
         return None
 
     def set_aside(self, ref: ShardRef) -> list[Path]:

@@ -13,11 +13,11 @@ from __future__ import annotations
 import os
 import pathlib
 import stat
-import zipfile
 import zlib
 
 import numpy as np
 
+from .._io import NPZ_READ_ERRORS as _NPZ_READ_ERRORS
 from ..errors import InputFileError
 from . import tables
 from .core import evaluate, _norm_dataset, _to_numpy, coerce_inputs
@@ -27,10 +27,6 @@ _Z_TO_SYMBOL = {z: s for s, z in tables.ATOMIC_NUMBER.items() if s.isalpha()}
 
 class MoleculeFileError(InputFileError):
     """A molecule file that cannot be read as it is (malformed, empty, not a regular file...)."""
-
-
-#: what a broken member of a (compressed) .npz raises while it is read
-_NPZ_READ_ERRORS = (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError, KeyError)
 
 
 def _symbol_index(sym: str, decoder) -> int:
