@@ -115,8 +115,11 @@ class LocalCluster:
         self.gcs_port: int | None = None
 
     def _start(self, name: str, cpus: int, head: bool) -> None:
-        tmp = tempfile.mkdtemp(prefix=f"stxray-{name}-", dir="/tmp")  # short: Ray's socket paths
-        self.dirs[name] = tmp
+        # short (Ray's socket paths); ROOT/ray is where a driver with RAY_TMPDIR=ROOT looks for
+        # the cluster running on this machine
+        root = tempfile.mkdtemp(prefix=f"stxray-{name}-", dir="/tmp")
+        self.dirs[name] = root
+        tmp = os.path.join(root, "ray")
         p = free_ports(8)
         lo, hi = free_port_range(12)
         args = ["ray", "start", "--node-ip-address", "127.0.0.1", "--num-cpus", str(cpus),
@@ -131,7 +134,7 @@ class LocalCluster:
             args += ["--head", "--port", str(p[6]), "--include-dashboard", "false", "--dashboard-host", "127.0.0.1"]
         else:
             args += ["--address", self.address]
-        env = dict(self.env, STOMAX_TEST_RAY=tmp)
+        env = dict(self.env, STOMAX_TEST_RAY=root)
         res = subprocess.run(args, env=env, capture_output=True, text=True, timeout=120)
         if res.returncode != 0:
             raise RuntimeError(f"ray start ({name}) failed: {res.stdout[-2000:]}{res.stderr[-2000:]}")

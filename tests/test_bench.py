@@ -340,11 +340,15 @@ def test_ray_missing_says_how_to_install(tmp_path, monkeypatch):
     assert res.exit_code != 0 and "pip install 'stomax[ray]'" in res.output
 
 
-def test_ray_executor_matches_local(tmp_path):
+def test_ray_executor_matches_local(tmp_path, monkeypatch):
     try:
         import ray
     except ImportError:
         pytest.skip("ray is not installed (pip install 'stomax[ray]'); the Ray executor test needs it")
+    import secrets
+
+    # this Ray's own token (Ray >= 2.5x turns token authentication on): none written to ~/.ray
+    monkeypatch.setenv("RAY_AUTH_TOKEN", secrets.token_hex(32))
     common = ["--samplers", "default,stomax", "--n-samples", 8, "--shard-size", 3, "--seeds", "0,1",
               "--steps", 20]
     bench(*common, "--batch-size", 3, "--out", tmp_path / "local")

@@ -206,3 +206,66 @@ def test_a_model_benched_against_another_dataset_is_refused_before_anything_is_w
     assert_refused(run("bench", "--dataset", "geom", "--steps", 2, "--n-samples", 1, "--no-progress",
                        "--out", out), "--dataset geom", "trained on qm9", "leave out --dataset")
     assert not out.exists()
+
+
+# ------------------------------------------------- an address that answers but is not Ray
+
+@pytest.fixture
+def not_ray_server():
+    """A TCP server on 127.0.0.1 that is not Ray: ``silent`` accepts and never answers, ``http``
+    answers as an HTTP/1.1 server does."""
+    import socket
+    import threading
+
+    servers, stop = [], threading.Event()
+
+    def start(kind: str) -> str:
+        srv = socket.socket()
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(8)
+        srv.settimeout(0.2)
+        servers.append(srv)
+
+        def serve():
+            conns = []
+            while not stop.is_set():
+                try:
+                    c, _ = srv.accept()
+                except OSError:
+                    continue
+                conns.append(c)
+                if kind == "http":
+                    c.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n")
+            for c in conns:
+                c.close()
+        threading.Thread(target=serve, daemon=True).start()
+        return f"127.0.0.1:{srv.getsockname()[1]}"
+    yield start
+    stop.set()
+    for s in servers:
+        s.close()
+
+
+@pytest.mark.parametrize("kind,seen", [("silent", "it sent nothing back within 2 s"),
+                                       ("http", "it answered b'HTTP/1.1")])
+def test_an_address_that_answers_but_is_not_ray_is_refused_before_out_is_written(tmp_path, not_ray_server,
+                                                                                  kind, seen):
+    import subprocess
+    import time
+
+    from _hardening import stomax_subprocess
+
+    pytest.importorskip("ray", reason="ray is not installed (pip install 'stomax[ray]')")
+    address, out = not_ray_server(kind), tmp_path / "run"
+    t0 = time.monotonic()
+    try:  # in a process of its own: a driver that waits on Ray's retries is ended, not awaited
+        res = stomax_subprocess(*BENCH, "--executor", "ray", "--ray-address", address, "--out", out,
+                                timeout=90, env={"STOMAX_RAY_CONNECT_TIMEOUT": "2"})
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"--ray-address {address} ({kind}, not Ray): no answer within 90 s")
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith("Error:")]
+    assert res.returncode == 1 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    assert f"--ray-address {address}: a server listens there but it is not a Ray cluster's head" in lines[0]
+    assert seen in lines[0], lines[0]
+    assert time.monotonic() - t0 < 60
+    assert not out.exists()

@@ -102,8 +102,9 @@ def given_command(ctx: click.Context) -> list[str]:
 @click.option("--threads", type=click.IntRange(min=0), default=1, show_default=True,
               help="torch CPU threads per sampling process (0 = torch's default). 1 is fastest on a "
                    "busy machine and keeps local and Ray runs bit-identical.")
-@click.option("--ray-address", default=None, help="Ray cluster to join [default: $RAY_ADDRESS, "
-                                                   "else a local Ray].")
+@click.option("--ray-address", default=None, help="Ray cluster to join (HOST:PORT of its head, or auto) "
+                                                   "[default: $RAY_ADDRESS, else the cluster running on "
+                                                   "this machine, else a local Ray].")
 @click.option("--ray-num-cpus", type=click.IntRange(min=1), default=None,
               help="Start a private local Ray with this many CPUs for this run (even where a "
                    "cluster already runs on this machine); ignored, with a line saying so, "

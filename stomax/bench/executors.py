@@ -90,7 +90,7 @@ RAY_CONNECT_TIMEOUT = 10.0
 RAY_TIMEOUT = 30.0
 RAY_TOKEN_HINT = ("copy the cluster's token (`ray get-auth-token` on the head node) to "
                   "~/.ray/auth_token on this machine, or point RAY_AUTH_TOKEN_PATH at it (or set "
-                  "RAY_AUTH_TOKEN); RAY_AUTH_MODE=disabled only joins a cluster started with it")
+                  "RAY_AUTH_TOKEN); set RAY_AUTH_MODE=disabled only for a cluster started with it")
 #: the HTTP/2 client preface and an empty SETTINGS frame: a Ray head (GCS, gRPC) answers with
 #: a SETTINGS frame of its own
 _H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"
@@ -189,6 +189,20 @@ def _running_cluster() -> str | None:
         return None
 
 
+def _token_source() -> str:
+    """Which Ray authentication token this process would send, in words."""
+    if os.environ.get("RAY_AUTH_MODE", "").lower() == "disabled":
+        return "none: RAY_AUTH_MODE=disabled"
+    if os.environ.get("RAY_AUTH_TOKEN"):
+        return "the token in RAY_AUTH_TOKEN"
+    path = os.environ.get("RAY_AUTH_TOKEN_PATH")
+    if path:
+        return f"the token in {path} (RAY_AUTH_TOKEN_PATH)" if os.path.isfile(path) else \
+            f"none: RAY_AUTH_TOKEN_PATH names {path}, which does not exist"
+    default = os.path.join(os.path.expanduser("~"), ".ray", "auth_token")
+    return f"the token in {default}" if os.path.isfile(default) else f"no token: there is no {default}"
+
+
 def _is_auth_error(exc: BaseException, ray) -> bool:
     auth = getattr(ray.exceptions, "AuthenticationError", None)
     text = str(exc).lower()
@@ -198,9 +212,9 @@ def _is_auth_error(exc: BaseException, ray) -> bool:
 @contextlib.contextmanager
 def ray_session(address: str | None = None, num_cpus: int | None = None, *,
                 echo: Callable[[str], None] = print, timeout: float | None = None):
-    """Join (or start) the Ray this run samples on, for the block; yields a one-word-plus
-    description of it.  Everything that can be refused is refused here, before the run writes
-    anything into ``--out``:
+    """Join (or start) the Ray this run samples on, for the block; yields its description
+    ("the Ray cluster at HOST:PORT", ...).  Everything that can be refused is refused here,
+    before the run writes anything into ``--out``:
 
     * ``address`` (or ``$RAY_ADDRESS``) given: it must answer as a Ray head within
       ``timeout`` seconds (:func:`check_ray_address`); ``num_cpus`` is ignored (the cluster's
@@ -220,6 +234,7 @@ def ray_session(address: str | None = None, num_cpus: int | None = None, *,
         return
     address = address or os.environ.get("RAY_ADDRESS") or None
     kw: dict = {"include_dashboard": False, "log_to_driver": True}
+    running = None
     if address is not None:
         check_ray_address(address, timeout)
         if num_cpus is not None:
@@ -248,12 +263,15 @@ def ray_session(address: str | None = None, num_cpus: int | None = None, *,
         ray.init(address=address, **kw)
     except Exception as exc:  # noqa: BLE001 - every failed join is one line
         if _is_auth_error(exc, ray):
-            raise BenchRayError(f"{where} requires token authentication and this process has no valid "
-                                f"token: {RAY_TOKEN_HINT}") from exc
-        detail = f"{type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''}"
+            raise BenchRayError(f"{where} refused this process: its token authentication does not match "
+                                f"(this process sends {_token_source()}); {RAY_TOKEN_HINT}") from exc
+        detail = f"{type(exc).__name__}: {_first_line(exc)}"
         if address not in (None, "local"):
             raise BenchConfigError(f"--ray-address {address}: could not join the Ray cluster "
                                    f"({detail}); {RAY_ADDRESS_HINT}") from exc
+        if address is None and running:
+            raise BenchConfigError(f"could not join {where}, recorded on this machine ({detail}); `ray stop` "
+                                   "clears a stale record, --ray-num-cpus N starts a private local Ray") from exc
         raise BenchConfigError(f"could not start {where} ({detail}); run with --executor local") from exc
     finally:
         for k, v in saved.items():
