@@ -131,7 +131,8 @@ class LocalCluster:
         if head:
             self.gcs_port = p[6]
             self.address = f"127.0.0.1:{p[6]}"
-            args += ["--head", "--port", str(p[6]), "--include-dashboard", "false", "--dashboard-host", "127.0.0.1"]
+            args += ["--head", "--port", str(p[6]), "--include-dashboard", "false",
+                     "--dashboard-host", "127.0.0.1"]
         else:
             args += ["--address", self.address]
         env = dict(self.env, STOMAX_TEST_RAY=root)

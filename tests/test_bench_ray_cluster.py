@@ -128,7 +128,8 @@ def test_a_cluster_that_needs_a_token_this_process_lacks_is_named_before_out_is_
 def test_executor_ray_says_which_running_cluster_it_joins_and_num_cpus_starts_a_private_one(cluster, tmp_path):
     here = {"RAY_TMPDIR": cluster.dirs["head"]}  # where `ray start --head` recorded the cluster
     port = str(cluster.gcs_port)
-    small = ("--samplers", "stomax", "--steps", 5, "--n-samples", 2, "--no-data-row", "--no-molecules", "--no-progress")
+    small = ("--samplers", "stomax", "--steps", 5, "--n-samples", 2, "--no-data-row", "--no-molecules",
+             "--no-progress")
     for extra, start, needle in [
             ((), "joining the Ray cluster already running on this machine at ",
              "--ray-num-cpus N starts a private"),

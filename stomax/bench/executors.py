@@ -128,6 +128,33 @@ def _host_port(address: str) -> tuple[str, int] | None:
     return host.strip("[]"), int(port)
 
 
+def _h2_reply(hp: tuple[str, int], timeout: float) -> bytes:
+    """Connect to ``hp``, send the HTTP/2 preface and read up to one frame header back within
+    ``timeout`` seconds in all.  Raises ``OSError`` (``socket.timeout`` included) when the
+    connection itself fails; returns what came back (b"" for nothing or a closed connection)."""
+    import socket
+    import time
+
+    deadline = time.monotonic() + timeout
+    reply = b""
+    with socket.create_connection(hp, timeout=timeout) as sock:
+        try:
+            sock.sendall(_H2_PREFACE)
+            while len(reply) < 9 and time.monotonic() < deadline:
+                sock.settimeout(max(0.05, deadline - time.monotonic()))
+                chunk = sock.recv(9 - len(reply))
+                if not chunk:
+                    break
+                reply += chunk
+        except OSError:
+            pass
+    return reply
+
+
+def _is_settings(reply: bytes) -> bool:
+    return len(reply) >= 9 and reply[3] == 0x04  # an HTTP/2 frame of type SETTINGS
+
+
 def check_ray_address(address: str, timeout: float | None = None) -> None:
     """Refuse, within ``timeout`` seconds, a ``HOST:PORT`` (or ``ray://HOST:PORT``) where nothing
     listens, or where what listens does not speak gRPC (HTTP/2) as a Ray head does, instead of
@@ -140,30 +167,18 @@ def check_ray_address(address: str, timeout: float | None = None) -> None:
     if hp is None:
         return
     timeout = _connect_timeout(timeout)
-    deadline = time.monotonic() + timeout
+    t0 = time.monotonic()
     try:
-        sock = socket.create_connection(hp, timeout=timeout)
+        reply = _h2_reply(hp, timeout)
     except socket.timeout:
         raise BenchConfigError(f"--ray-address {address}: no answer within {timeout:g} s; "
                                f"{RAY_ADDRESS_HINT}") from None
     except OSError as exc:
         raise BenchConfigError(f"--ray-address {address}: cannot connect ({exc.strerror or exc}); "
                                f"{RAY_ADDRESS_HINT}") from None
-    reply = b""
-    with sock:
-        try:
-            sock.sendall(_H2_PREFACE)
-            while len(reply) < 9 and time.monotonic() < deadline:
-                sock.settimeout(max(0.05, deadline - time.monotonic()))
-                chunk = sock.recv(9 - len(reply))
-                if not chunk:
-                    break
-                reply += chunk
-        except OSError:
-            pass
-    if len(reply) < 9 or reply[3] != 0x04:  # frame type SETTINGS
+    if not _is_settings(reply):
         seen = (f"it answered {reply[:24]!r}" if reply else
-                f"it sent nothing back within {timeout:g} s" if time.monotonic() >= deadline
+                f"it sent nothing back within {timeout:g} s" if time.monotonic() - t0 >= timeout
                 else "it closed the connection")
         raise BenchConfigError(f"--ray-address {address}: a server listens there but it is not a Ray "
                                f"cluster's head ({seen}; a Ray head answers gRPC); give the head's GCS "
@@ -330,15 +345,13 @@ def describe_ray_failure(exc: BaseException, ray) -> str:
 
 
 def _gcs_answers(address: str | None, timeout: float = 2.0) -> bool:
-    """Whether the head's GCS accepts a TCP connection (None: unknown address, say yes)."""
-    import socket
-
+    """Whether the head's GCS answers gRPC (an HTTP/2 SETTINGS frame) within ``timeout``
+    seconds: a dead, stopped or unreachable head does not (None: unknown address, say yes)."""
     hp = _host_port(address) if address else None
     if hp is None:
         return True
     try:
-        with socket.create_connection(hp, timeout=timeout):
-            return True
+        return _is_settings(_h2_reply(hp, timeout))
     except OSError:
         return False
 

@@ -86,12 +86,15 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
         raise BenchConfigError(f"--batch-size must be >= 1, got {batch_size}")
     if executor == "ray":
         import_ray()  # fail early, with the install hint
+    load_plugins(plugins)
+    cells = expand(parse_samplers(samplers), [parse_param(p) for p in params], parse_steps(steps))
+    seed_list = parse_seeds(seeds)
     with contextlib.ExitStack() as session:
         if executor == "ray":  # joined (or refused) before any model loads or --out is written
             session.enter_context(ray_session(ray_address, ray_num_cpus, echo=echo))
         n_todo, reused, root = _plan_and_sample(
-            model=model, checkout=checkout, samplers=samplers, params=params, steps=steps, n_samples=n_samples,
-            seeds=seeds, batch_size=batch_size, shard_size=shard_size, out=out, dataset=dataset,
+            model=model, checkout=checkout, cells=cells, seed_list=seed_list, n_samples=n_samples,
+            batch_size=batch_size, shard_size=shard_size, out=out, dataset=dataset,
             executor=executor, device=device, plugins=plugins, ray_timeout=ray_timeout, threads=threads,
             progress=progress, echo=echo, command=command)
     result = render_report(root, protocol=protocol, novelty=novelty, data_row=data_row,
@@ -100,15 +103,12 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
     return result
 
 
-def _plan_and_sample(*, model, checkout, samplers, params, steps, n_samples, seeds, batch_size, shard_size,
-                     out, dataset, executor, device, plugins, ray_timeout, threads, progress, echo,
+def _plan_and_sample(*, model, checkout, cells, seed_list, n_samples, batch_size, shard_size, out, dataset,
+                     executor, device, plugins, ray_timeout, threads, progress, echo,
                      command) -> tuple[int, int, Path]:
     """Load the models, plan the shards, claim ``out`` and sample what is not done yet;
     returns (shards sampled, shards reused, the output directory)."""
-    load_plugins(plugins)
     set_threads(threads, device)
-    cells = expand(parse_samplers(samplers), [parse_param(p) for p in params], parse_steps(steps))
-    seed_list = parse_seeds(seeds)
     specs = [parse_model(m, checkout_for(m, checkout)) for m in ([model] if isinstance(model, str) else model)]
     if not specs:
         raise BenchConfigError("no --model")

@@ -33,8 +33,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .._io import (NPZ_READ_ERRORS, atomic_path, clean_temporaries, os_error_message, set_aside, sha256_file,  # noqa: F401
-                   utc_stamp, write_json_atomic, write_text_atomic)
+from .._io import (NPZ_READ_ERRORS, atomic_path, clean_temporaries, os_error_message,  # noqa: F401
+                   set_aside, sha256_file, utc_stamp, write_json_atomic, write_text_atomic)
 from ..errors import OutputError, StomaxError
 from .grid import canonical, canonical_json
 
