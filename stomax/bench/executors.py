@@ -3,7 +3,10 @@ the model loaded once.  ``ray``: one Ray task per shard (``num_gpus=1`` per task
 cluster has GPUs), each worker loading the model once and returning its samples, which this
 process writes as they arrive.  Both sample through :func:`stomax.bench.worker.sample_shard`
 and store through :meth:`stomax.bench.store.Store.write_shard`, so they write the same files;
-there is no scheduler of our own beyond Ray's.
+there is no scheduler of our own beyond Ray's.  :func:`ray_session` joins (or refuses) the
+cluster before anything is written; :func:`run_ray` turns Ray failing under a run (a node, a
+worker, a lost result, a head that stops answering for ``--ray-timeout``) into
+:class:`RayFailure`, which the runner reports in one line with what is safe on disk.
 """
 from __future__ import annotations
 
