@@ -39,7 +39,7 @@ from stomax.grid import lattice_grid
 from stomax.buckets import buckets, unbucket
 from stomax.noise import PerMoleculeNoise, as_mask, draw_num_atoms
 
-from stomax import compat
+from stomax import compat, conditional
 
 N_DIMS = 3
 _MISSING = object()
@@ -321,7 +321,13 @@ class EDMAdapter(Adapter):
             qm9_models, qm9_sampling, datasets_config = compat.import_checkout(
                 root, ["qm9.models", "qm9.sampling", "configs.datasets_config"])
             dataset_info = datasets_config.get_dataset_info(args.dataset, args.remove_h)
-            module, nodes_dist, prop_dist = qm9_models.get_model(args, args.device, dataset_info, None)
+            # a conditional model's property distribution and normaliser, as eval_conditional_qm9.py builds them
+            cond = conditional.conditioning(args)
+            loaders = conditional.dataloaders(root, args) if cond else None
+            module, nodes_dist, prop_dist = qm9_models.get_model(args, args.device, dataset_info,
+                                                                 loaders["train"] if cond else None)
+            if cond:
+                prop_dist.set_normalizer(conditional.property_norms(root, loaders, cond, args.dataset))
         fn = weights.name if weights is not None else (
             "generative_model_ema.npy" if getattr(args, "ema_decay", 0) > 0 else "generative_model.npy")
         module.load_state_dict(torch.load(model_path / fn, map_location=args.device))
@@ -329,13 +335,16 @@ class EDMAdapter(Adapter):
         module.eval()
         from stomax._io import sha256_file
 
+        evaluated = "geom" if "geom" in str(args.dataset) else "qm9"  # qm9_second_half: QM9's molecules
         describe = {
             "adapter": self.name, "checkpoint": str(model_path / fn),
             "checkpoint_sha256": sha256_file(model_path / fn), "upstream_commit": compat.git_commit(root),
-            "dataset": getattr(args, "dataset", None), "timesteps": int(getattr(module, "T", 0)) or None,
+            "dataset": evaluated, "timesteps": int(getattr(module, "T", 0)) or None,
             "noise_schedule": getattr(args, "diffusion_noise_schedule", None),
-            "include_charges": bool(getattr(args, "include_charges", False))}
-        return EDMModel(self, module, dataset="geom" if "geom" in str(args.dataset) else "qm9",
+            "include_charges": bool(getattr(args, "include_charges", False)),
+            **({"upstream_dataset": args.dataset} if args.dataset != evaluated else {}),
+            **({"conditioning": cond} if cond else {})}
+        return EDMModel(self, module, dataset=evaluated,
                         describe=describe, args=args, dataset_info=dataset_info, nodes_dist=nodes_dist,
                         prop_dist=prop_dist, sample_fn=qm9_sampling.sample)
 
@@ -357,11 +366,10 @@ class EDMAdapter(Adapter):
 
         model = self.loaded(model)
         args = model.args
-        if len(getattr(args, "conditioning", []) or []) > 0:
-            raise AdapterError("conditional EDM models are not supported by sample_molecules")
         if rng == "global":
             torch.manual_seed(seed)
         pos, types, masks, charges = [], [], [], []
+        targets = {conditional.target_key(p): [] for p in conditional.conditioning(args)}
         options = {"bucket": bucket, **({"n_steps": n_steps} if n_steps is not None else {})}
         done = 0
         with stomax.use(model.module, sampler, rng=rng, seed=seed, options=options) as active:
@@ -369,8 +377,9 @@ class EDMAdapter(Adapter):
             while done < n_samples:
                 bs = min(batch_size, n_samples - done)
                 nodes = self.node_counts(model, bs, rng, seed, first_index + done)
+                context = self.targets(model, nodes, rng, seed, first_index + done, targets)
                 out = model.sample_fn(args, args.device, model.module, model.dataset_info,
-                                      prop_dist=model.prop_dist, nodesxsample=nodes)
+                                      prop_dist=model.prop_dist, nodesxsample=nodes, context=context)
                 one_hot, charge, x, node_mask = out[:4]
                 if isinstance(x, list):  # UniGEM with bond prediction
                     x = x[0]
@@ -386,7 +395,27 @@ class EDMAdapter(Adapter):
                   "atom_types": np.concatenate(types), "node_mask": np.concatenate(masks)}
         if charges:
             result["charges"] = np.concatenate(charges)
+        result.update({k: np.concatenate(v) for k, v in targets.items()})
         return result
+
+    def targets(self, model: EDMModel, nodes, rng: str, seed: int, first: int, into: dict):
+        """The context of molecules ``first ..`` (atom counts ``nodes``) of a conditional model,
+        their targets (property units) appended to ``into[target_<property>]``; None when the
+        model is unconditional.  Per molecule from ``(seed, index)``
+        (:func:`stomax.conditional.draw_targets`), or (``rng="global"``) upstream's own
+        ``prop_dist.sample_batch`` on the global RNG, where upstream's ``sample`` draws it."""
+        if not into:
+            return None
+        d = model.prop_dist
+        if rng == "per_molecule":
+            context, values = conditional.draw_targets(d, nodes, seed, range(first, first + len(nodes)))
+        else:
+            context = d.sample_batch(nodes)
+            values = {p: (context[:, j].double() * float(d.normalizer[p]["mad"])
+                          + float(d.normalizer[p]["mean"])).numpy() for j, p in enumerate(d.properties)}
+        for p, v in values.items():
+            into[conditional.target_key(p)].append(np.asarray(v, dtype=np.float64))
+        return context.to(model.args.device)
 
 
 # ------------------------------------------------------------------------------ buckets

@@ -75,8 +75,13 @@ def build_model(checkout, args, *, seed: int = 0, flavour: str = "edm"):
         with stand_ins():
             models, datasets_config = import_checkout(checkout, ["qm9.models", "configs.datasets_config"])
         info = datasets_config.get_dataset_info(args.dataset, args.remove_h)
+        train = None
+        if getattr(args, "conditioning", None):  # its property distribution needs the training split
+            from .conditional import dataloaders
+
+            train = dataloaders(checkout, args)["train"]
         torch.manual_seed(seed)
-        model, nodes_dist, _ = models.get_model(args, torch.device("cpu"), info, None)
+        model, nodes_dist, _ = models.get_model(args, torch.device("cpu"), info, train)
     model.eval()
     return model, nodes_dist, info
 
@@ -95,14 +100,16 @@ def save_model_dir(model, args, out, ema_model=None) -> Path:
     return out
 
 
-def _qm9_batches(batch_size: int, seed: int, include_charges: bool):
-    """Endless random batches of QM9 training molecules in EDM's training format."""
+def _qm9_batches(batch_size: int, seed: int, include_charges: bool, context=None):
+    """Endless random batches of QM9 training molecules in EDM's training format;
+    ``context=(properties, norms)``: also EDM's context (``qm9.utils.prepare_context``: the
+    normalised properties on every atom) for a conditional model, else None."""
     import numpy as np
     import torch
 
     from .data.qm9 import load_split
 
-    d = load_split("train")
+    d = load_split("train", properties=context is not None)
     rng = np.random.default_rng(seed)
     z = np.array([1, 6, 7, 8, 9])
     while True:
@@ -118,7 +125,12 @@ def _qm9_batches(batch_size: int, seed: int, include_charges: bool):
         charges = torch.from_numpy(z)[types].float().unsqueeze(2) * node_mask if include_charges \
             else torch.zeros(0)
         edge = (node_mask * node_mask.transpose(1, 2)) * (1 - torch.eye(n)).unsqueeze(0)
-        yield x, {"categorical": one_hot, "integer": charges}, node_mask, edge.reshape(batch_size * n * n, 1)
+        ctx = None
+        if context is not None:
+            props, norms = context
+            ctx = torch.cat([((torch.from_numpy(d[p][idx]).float() - norms[p]["mean"]) / norms[p]["mad"])
+                             .view(-1, 1, 1).expand(-1, n, 1) for p in props], 2) * node_mask
+        yield x, {"categorical": one_hot, "integer": charges}, node_mask, edge.reshape(batch_size * n * n, 1), ctx
 
 
 def train(checkout, model, nodes_dist, args, steps: int, *, batch_size: int = 32, lr: float = 1e-3,
@@ -132,14 +144,21 @@ def train(checkout, model, nodes_dist, args, steps: int, *, batch_size: int = 32
 
     (losses,) = import_checkout(checkout, ["qm9.losses"])
     opt = torch.optim.Adam(model.parameters(), lr=lr, amsgrad=True)
-    batches = _qm9_batches(batch_size, seed, bool(args.include_charges))
+    context = None
+    if getattr(args, "conditioning", None):
+        from . import conditional
+
+        norms = conditional.property_norms(checkout, conditional.dataloaders(checkout, args), args.conditioning,
+                                           args.dataset)
+        context = (list(args.conditioning), norms)
+    batches = _qm9_batches(batch_size, seed, bool(args.include_charges), context)
     torch.manual_seed(seed)
     model.train()
     out = []
     for _ in tqdm(range(int(steps)), desc="training the demo model", unit="step", disable=not progress,
                   dynamic_ncols=True):
-        x, h, node_mask, edge_mask = next(batches)
-        nll, _, _ = losses.compute_loss_and_nll(args, model, nodes_dist, x, h, node_mask, edge_mask, None)
+        x, h, node_mask, edge_mask, ctx = next(batches)
+        nll, _, _ = losses.compute_loss_and_nll(args, model, nodes_dist, x, h, node_mask, edge_mask, ctx)
         opt.zero_grad()
         nll.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -149,6 +168,8 @@ def train(checkout, model, nodes_dist, args, steps: int, *, batch_size: int = 32
     return out
 
 
+#: the properties EDM's conditional experiments use (its Table 3)
+CONDITIONING_PROPERTIES = ("alpha", "gap", "homo", "lumo", "mu", "Cv")
 #: training steps of the EDM demo by default: random EDM weights are chaotic (|eps_hat| ~ 1e4),
 #: StoMax's larger early variance then overflows within 1000 steps; 25 steps already tame it
 DEMO_TRAIN_STEPS = 100
@@ -159,14 +180,18 @@ DEMO_FILTER_N_ATOMS = 9
 
 def write_demo_model(repo: str, checkout, out, *, train_steps: int | None = None, nf: int = 32,
                      n_layers: int = 2, seed: int = 0, datadir: str = "qm9/temp", batch_size: int = 128,
-                     filter_n_atoms: int = DEMO_FILTER_N_ATOMS, progress: bool = True) -> dict:
+                     filter_n_atoms: int = DEMO_FILTER_N_ATOMS, conditioning: str | None = None,
+                     progress: bool = True) -> dict:
     """Write a demo model for ``repo`` (edm or unigem) built from ``checkout`` into ``out``.
 
     ``train_steps``: None = :data:`DEMO_TRAIN_STEPS` for EDM, 0 (random weights) for UniGEM.
     ``datadir`` goes into ``args.pickle`` (where ``eval_analyze.py`` looks for
     ``qm9/{train,valid,test}.npz``, relative to the directory it runs in); ``batch_size`` and
     ``filter_n_atoms`` (EDM's own option; 0 = None) shape its NLL pass over the validation and
-    test splits (sampling does not depend on them).  Returns what was written."""
+    test splits (sampling does not depend on them).  ``conditioning`` (EDM): a model conditioned
+    on that QM9 property, as EDM's ``main_qm9.py --conditioning alpha --dataset qm9_second_half``
+    writes it (what its ``eval_conditional_qm9.py`` loads; no filter_n_atoms: its property
+    distribution needs every atom count).  Returns what was written."""
     repo = str(repo).lower()
     if repo not in REPOS:
         raise DemoError(f"--repo {repo!r}: demo models exist for {', '.join(REPOS)}")
@@ -185,14 +210,90 @@ def write_demo_model(repo: str, checkout, out, *, train_steps: int | None = None
     if train_steps and repo != "edm":
         raise DemoError("--train-steps: brief training is implemented for EDM; "
                         f"a {repo} demo model has random weights (drop --train-steps)")
+    cond = {}
+    if conditioning:
+        if repo != "edm":
+            raise DemoError(f"--conditioning: conditional demo models are built for edm, not {repo}")
+        if conditioning not in CONDITIONING_PROPERTIES:
+            raise DemoError(f"--conditioning {conditioning!r}: choose one of {', '.join(CONDITIONING_PROPERTIES)} "
+                            "(EDM's conditional properties)")
+        cond = dict(dataset="qm9_second_half", conditioning=[conditioning], context_node_nf=1,
+                    include_charges=False, normalize_factors=[1, 8, 1], filter_n_atoms=0)
     args = tiny_args(repo, nf=nf, n_layers=n_layers, exp_name="stomax_demo", datadir=str(datadir),
-                     batch_size=int(batch_size), filter_n_atoms=int(filter_n_atoms) or None)
+                     batch_size=int(batch_size), filter_n_atoms=int(filter_n_atoms), **cond)
+    args.filter_n_atoms = args.filter_n_atoms or None
     model, nodes_dist, _ = build_model(root, args, seed=seed, flavour=repo)
     losses = train(root, model, nodes_dist, args, train_steps, seed=seed, progress=progress) if train_steps else []
     path = save_model_dir(model, args, out)
     n_params = sum(p.numel() for p in model.parameters())
     return {"out": path, "repo": repo, "parameters": n_params, "train_steps": int(train_steps),
             "losses": losses, "files": sorted(p.name for p in path.iterdir())}
+
+
+#: training steps of the demo property classifier by default (batches of 32; ~0.2 s a step on a CPU)
+CLASSIFIER_TRAIN_STEPS = 200
+
+
+def classifier_args(prop: str, *, nf: int = 32, n_layers: int = 2, batch_size: int = 32, lr: float = 1e-3,
+                    **overrides) -> argparse.Namespace:
+    """The ``argparse.Namespace`` EDM's ``qm9/property_prediction/main_qm9_prop.py`` pickles
+    (its defaults: EGNN on ``qm9_first_half``, attention, no node attributes), shrunk."""
+    a = dict(exp_name=f"stomax_demo_{prop}", batch_size=batch_size, epochs=1, no_cuda=True, seed=1,
+             log_interval=20, test_interval=1, outf="outputs", lr=lr, nf=nf, attention=1, n_layers=n_layers,
+             property=prop, num_workers=0, filter_n_atoms=None, charge_power=2, dataset="qm9_first_half",
+             datadir="../../qm9/temp", remove_h=False, include_charges=True, node_attr=0, weight_decay=1e-16,
+             save_path=1e-16, model_name="egnn", save_model=True, cuda=False, device="cpu")
+    a.update(overrides)
+    return argparse.Namespace(**a)
+
+
+def write_classifier_demo(checkout, out, prop: str = "alpha", *, train_steps: int = CLASSIFIER_TRAIN_STEPS,
+                          nf: int = 32, n_layers: int = 2, seed: int = 0, progress: bool = True) -> dict:
+    """A property classifier in the layout of EDM's ``qm9/property_prediction`` (``OUT/args.pickle``
+    + ``OUT/best_checkpoint.npy``, what ``eval_conditional_qm9.py --classifiers_path OUT`` loads):
+    the checkout's own EGNN (``main_qm9_prop.get_model``) trained ``train_steps`` batches with its
+    own ``train`` on the first half of QM9's training split, as EDM trains its classifiers."""
+    import torch
+    from tqdm.auto import tqdm
+
+    from . import conditional
+    from ._log import upstream_output
+
+    if prop not in CONDITIONING_PROPERTIES:
+        raise DemoError(f"--classifier {prop!r}: choose one of {', '.join(CONDITIONING_PROPERTIES)}")
+    root = Path(checkout).expanduser()
+    if not (root / "qm9" / "property_prediction" / "main_qm9_prop.py").is_file():
+        raise DemoError(f"--checkout {checkout}: not an EDM checkout (no qm9/property_prediction/"
+                        "main_qm9_prop.py); pass the repository root")
+    args = classifier_args(prop, nf=nf, n_layers=n_layers)
+    loaders = conditional.dataloaders(root, args)
+    norms = conditional.property_norms(root, loaders, [prop], args.dataset)
+    mean, mad = norms[prop]["mean"], norms[prop]["mad"]
+    mod = conditional.prop_module(root)
+    torch.manual_seed(seed)
+    model = mod.get_model(args)
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    constant = torch.optim.lr_scheduler.LambdaLR(opt, lambda epoch: 1.0)
+    batches, losses = iter(loaders["train"]), []
+    for _ in tqdm(range(int(train_steps)), desc="training the demo classifier", unit="step",
+                  disable=not progress, dynamic_ncols=True):
+        try:
+            batch = next(batches)
+        except StopIteration:
+            batches = iter(loaders["train"])
+            batch = next(batches)
+        with upstream_output(os.devnull, "classifier step"):  # its own train(): one batch, one step
+            losses.append(mod.train(model, 0, [batch], mean, mad, prop, "cpu", partition="train",
+                                    optimizer=opt, lr_scheduler=constant, log_interval=10 ** 9))
+    model.eval()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "args.pickle", "wb") as fh:
+        pickle.dump(args, fh)
+    torch.save(model.state_dict(), out / "best_checkpoint.npy")
+    return {"out": out, "repo": "edm", "parameters": sum(p.numel() for p in model.parameters()),
+            "train_steps": int(train_steps), "losses": losses, "property": prop,
+            "files": sorted(p.name for p in out.iterdir())}
 
 
 def write_geobfn_demo(checkout, out, *, hidden_nf: int = 32, n_layers: int = 2, seed: int = 0,
@@ -252,7 +353,8 @@ except ImportError:  # pragma: no cover - click is a dependency
 
 if click is not None:
     @click.command("demo-model", context_settings={"help_option_names": ["-h", "--help"]})
-    @click.option("--repo", type=click.Choice(REPOS), required=True, help="Which upstream codebase.")
+    @click.option("--repo", type=click.Choice(REPOS), default=None,
+                  help="Which upstream codebase (required, except with --classifier: EDM's).")
     @click.option("--checkout", type=click.Path(file_okay=False, exists=True), default=None,
                   help="The upstream repository root [default: $STOMAX_<REPO>_REPO].")
     @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
@@ -273,29 +375,57 @@ if click is not None:
     @click.option("--datadir", default="qm9/temp", show_default=True,
                   help="args.datadir: where eval_analyze.py reads qm9/{train,valid,test}.npz, relative to "
                        "the directory it runs in (write them with stomax data qm9 --edm-layout --out DATADIR).")
+    @click.option("--conditioning", type=click.Choice(CONDITIONING_PROPERTIES), default=None,
+                  help="EDM: a model conditioned on this QM9 property, as main_qm9.py --conditioning PROP "
+                       "--dataset qm9_second_half writes it (for eval_conditional_qm9.py and stomax bench).")
+    @click.option("--classifier", "classifier", type=click.Choice(CONDITIONING_PROPERTIES), default=None,
+                  help="Instead of a generative model: a property classifier of EDM's "
+                       "qm9/property_prediction (args.pickle + best_checkpoint.npy) briefly trained with its "
+                       f"own code ({CLASSIFIER_TRAIN_STEPS} steps of 32 molecules by default, or --train-steps; ~0.2 s a step).")
     @click.option("--progress/--no-progress", default=True, show_default=True)
-    def demo_command(repo, checkout, out_dir, train_steps, filter_n_atoms, nf, n_layers, seed, datadir, progress):
+    def demo_command(repo, checkout, out_dir, train_steps, filter_n_atoms, nf, n_layers, seed, datadir,
+                     conditioning, classifier, progress):
         """Write a small EDM / UniGEM / GeoBFN model (random or briefly trained weights) in the
         upstream's own output layout, built with the checkout's own code, to try `stomax patch` with
         the upstream's own scripts (EDM: eval_analyze.py) or `stomax bench --model edm:OUT`.  Its
         molecules are not meant to be good."""
         import os
 
+        if classifier is not None:
+            if repo not in (None, "edm") or conditioning:
+                raise click.UsageError("--classifier writes an EDM property classifier: drop --repo/--conditioning")
+            repo = "edm"
+        elif repo is None:
+            raise click.UsageError("--repo is needed (edm, unigem or geobfn), or --classifier PROP")
         if checkout is None:
             var = f"STOMAX_{repo.upper()}_REPO"
             checkout = os.environ.get(var)
             if not checkout:
                 raise click.UsageError(f"--checkout DIR is needed (or set {var}): the {repo} repository root")
         try:
+            if classifier is not None:
+                res = write_classifier_demo(checkout, out_dir, classifier, nf=nf, n_layers=n_layers, seed=seed,
+                                            progress=progress,
+                                            **({} if train_steps is None else {"train_steps": train_steps}))
+                click.echo(f"wrote an edm {classifier} property classifier ({res['parameters']:,} parameters, "
+                           f"trained {res['train_steps']} steps, L1 loss {res['losses'][0]:.3f} -> "
+                           f"{res['losses'][-1]:.3f} in units of the mean absolute deviation) to {res['out']}: "
+                           f"{', '.join(res['files'])}")
+                return
             res = write_demo_model(repo, checkout, out_dir, train_steps=train_steps, nf=nf, n_layers=n_layers,
                                    seed=seed, datadir=datadir, filter_n_atoms=filter_n_atoms,
-                                   progress=progress)
+                                   conditioning=conditioning, progress=progress)
         except StomaxError as exc:
             raise click.ClickException(str(exc)) from exc
         how = (f"trained {res['train_steps']} steps (loss {res['losses'][0]:.3f} -> {res['losses'][-1]:.3f})"
                if res["train_steps"] else "random weights")
-        click.echo(f"wrote a {repo} demo model ({res['parameters']:,} parameters, {how}) to {res['out']}: "
+        what = f"conditioned on {conditioning}, " if conditioning else ""
+        click.echo(f"wrote a {repo} demo model ({what}{res['parameters']:,} parameters, {how}) to {res['out']}: "
                    f"{', '.join(res['files'])}")
+        if conditioning:
+            click.echo(f"try: stomax bench --model edm:{res['out']} --checkout {checkout} --n-samples 10 --steps 50 "
+                       f"--classifier CLASSIFIER_DIR (stomax demo-model --classifier {conditioning} --out CLASSIFIER_DIR)")
+            return
         if repo == "geobfn":
             click.echo(f"try: stomax bench --model geobfn:{res['out']} --checkout {checkout} --n-samples 10 --steps 50\n"
                        f" or, from {out_dir} (with dataset/qm9/*.npz: stomax data qm9 --edm-layout --out dataset): "

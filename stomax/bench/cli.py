@@ -90,12 +90,16 @@ def _fail(exc: Exception):
                    "per-molecule stomax_stable / stomax_valid / stomax_reason) and a PNG grid.")
 @click.option("--png-molecules", type=click.IntRange(min=0), default=MOLECULES_DRAWN, show_default=True,
               help="Molecules drawn per row in OUT/molecules/<row>.png (0: no PNG).")
+@click.option("--classifier", type=click.Path(file_okay=False, exists=True), default=None,
+              help="A property classifier (EDM's qm9/property_prediction: args.pickle + "
+                   "best_checkpoint.npy) for a conditional model: adds MAE(<property>) per row and the "
+                   "classifier's MAE on real molecules to the Data row.")
 @click.option("--report-only", is_flag=True, help="Only re-render the reports from the shards in --out.")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bars.")
 @click.pass_context
 def bench_command(ctx, models, checkouts, samplers, params, steps, n_samples, seeds, batch_size,
                   shard_size, out, dataset, protocol, novelty, data_row, executor, device, threads, ray_address,
-                  ray_num_cpus, plugins, write_mols, png_molecules, report_only, progress):
+                  ray_num_cpus, plugins, write_mols, png_molecules, classifier, report_only, progress):
     """Benchmark samplers on a trained model: the paper's table (and Fig. 1 for
     interpolation sweeps), from resumable shards.
 
@@ -110,14 +114,16 @@ def bench_command(ctx, models, checkouts, samplers, params, steps, n_samples, se
             if out is None:
                 raise click.UsageError("--report-only needs --out DIR")
             render_report(out, protocol=protocol, novelty=novelty, data_row=data_row, plugins=plugins,
-                          molecules=png_molecules if write_mols else None, progress=progress, echo=click.echo)
+                          molecules=png_molecules if write_mols else None, classifier=classifier,
+                          progress=progress, echo=click.echo)
             return
         run_bench(model=list(models), checkout=list(checkouts), samplers=samplers, params=params, steps=steps,
                   n_samples=n_samples, seeds=seeds, batch_size=batch_size, shard_size=shard_size,
                   out=out, dataset=dataset, protocol=protocol, executor=executor,
                   device=_device(device), threads=threads, plugins=plugins, ray_address=ray_address,
                   ray_num_cpus=ray_num_cpus, novelty=novelty, data_row=data_row,
-                  molecules=png_molecules if write_mols else None, progress=progress, echo=click.echo)
+                  molecules=png_molecules if write_mols else None, classifier=classifier, progress=progress,
+                  echo=click.echo)
     except BrokenPipeError:
         raise
     except (StomaxError, OSError) as exc:
@@ -133,13 +139,18 @@ def bench_command(ctx, models, checkouts, samplers, params, steps, n_samples, se
 @click.option("--plugin", "plugins", multiple=True, metavar="MODULE|FILE.py")
 @click.option("--molecules/--no-molecules", "write_mols", default=True, show_default=True)
 @click.option("--png-molecules", type=click.IntRange(min=0), default=MOLECULES_DRAWN, show_default=True)
+@click.option("--classifier", type=click.Path(file_okay=False, exists=True), default=None,
+              help="A property classifier (EDM's qm9/property_prediction: args.pickle + "
+                   "best_checkpoint.npy) for a conditional model: adds MAE(<property>) per row and the "
+                   "classifier's MAE on real molecules to the Data row.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
-def report_command(out, protocol, novelty, data_row, plugins, write_mols, png_molecules, progress):
+def report_command(out, protocol, novelty, data_row, plugins, write_mols, png_molecules, classifier, progress):
     """Re-render results.{md,csv,json} and the figure from the shards in --out (no sampling;
     an unfinished run is reported with its incomplete rows marked)."""
     try:
         render_report(out, protocol=protocol, novelty=novelty, data_row=data_row, plugins=plugins,
-                      molecules=png_molecules if write_mols else None, progress=progress, echo=click.echo)
+                      molecules=png_molecules if write_mols else None, classifier=classifier,
+                      progress=progress, echo=click.echo)
     except BrokenPipeError:
         raise
     except (StomaxError, OSError) as exc:

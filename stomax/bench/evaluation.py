@@ -14,7 +14,7 @@ import numpy as np
 
 from .grid import config_hash
 from ..evaluate.io import concat_arrays as merge_arrays  # noqa: F401 - the bench's name for it
-from .store import BenchStoreError, ShardRef, Store, damaged_message, sha256_file, write_json_atomic
+from .store import BenchStoreError, ShardRef, Store, damaged_message, sha256_file, target_keys, write_json_atomic
 
 METRIC_KEYS = ("atom_stability", "mol_stability", "validity", "uniqueness", "valid_and_unique",
                "novelty", "n_molecules", "n_atoms", "dataset", "protocol", "stomax_version")
@@ -40,8 +40,9 @@ def write_molecules(rep, arrays: dict, sdf, png, n_png: int) -> None:
     from ..evaluate.export import write_png, write_sdf
 
     args = (rep, arrays["positions"], arrays["atom_types"], arrays["node_mask"])
+    targets = {f"stomax_{k}": arrays[k] for k in target_keys(arrays)}  # a conditional model's
     try:
-        write_sdf(sdf, *args)
+        write_sdf(sdf, *args, properties=targets)
         if n_png:
             write_png(png, *args, n=n_png)
     except OSError as exc:
@@ -58,11 +59,12 @@ def _std(values) -> float | None:
 def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, protocol: str,
                   reference_smiles=None, reference_id: str | None = None,
                   allow_partial: bool = True, run_hash: str | None = None,
-                  molecules: tuple | None = None) -> dict:
+                  molecules: tuple | None = None, property_mae=None) -> dict:
     """Score the finished shards among ``refs`` (one cell).  Returns ``{"metrics", "per_seed",
     "std", "n", "n_expected", "complete", "sampling_seconds", "env", "model_info"}``.
     ``molecules=(sdf path, png path, n drawn)`` also writes the cell's molecules (rewritten
-    whenever the scores are, and when a file is missing)."""
+    whenever the scores are, and when a file is missing).  ``property_mae``: a
+    :class:`stomax.conditional.PropertyMAE` (the result's ``property_mae``)."""
     done = [r for r in refs if store.is_done(r, run_hash)]  # shards of another run never count
     complete = len(done) == len(refs)
     n_expected = sum(r.count for r in refs)
@@ -76,7 +78,7 @@ def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, proto
             raise BenchStoreError(damaged_message(npz))
     cache_key = config_hash({"shas": [m["samples_sha256"] for m in manifests], "dataset": dataset,
                              "protocol": protocol, "reference": reference_id,
-                             "version": _version()})
+                             "version": _version(), **({"classifier": property_mae.id} if property_mae else {})})
     cache = store.shard_dir(refs[0].row_key) / "metrics.json"
     cached = _cached(cache, cache_key, "result")
     if cached is not None and (molecules is None or (molecules[0].exists()
@@ -95,13 +97,16 @@ def evaluate_cell(store: Store, refs: Sequence[ShardRef], *, dataset: str, proto
         if len(seeds) > 1:
             per_seed[str(s)] = score(merge_arrays(parts), dataset=dataset, protocol=protocol,
                                      reference_smiles=reference_smiles)
-    metrics = score(merge_arrays(merged_parts), dataset=dataset, protocol=protocol,
+    merged = merge_arrays(merged_parts)
+    metrics = score(merged, dataset=dataset, protocol=protocol,
                     reference_smiles=reference_smiles, molecules=molecules)
     std = {k: _std([per_seed[s].get(k) for s in per_seed]) for k in RATE_KEYS} if per_seed else {}
     result = {"metrics": metrics, "per_seed": per_seed, "std": std,
               "n": sum(r.count for r in done), "n_expected": n_expected, "complete": complete,
               "sampling_seconds": round(sum(m["timing"]["seconds"] for m in manifests), 3),
               "env": manifests[0].get("env"), "model_info": manifests[0].get("model_info")}
+    if property_mae is not None:
+        result["property_mae"] = property_mae(merged)
     write_json_atomic(cache, {"cache_key": cache_key, "result": result})
     return result
 
@@ -145,3 +150,17 @@ def training_sample_row(store: Store, dataset: str, n: int, *, protocol: str, se
            **metrics}
     write_json_atomic(cache, {"cache_key": key, "row": row})
     return row
+
+
+def classifier_lower_bound(store: Store, scorer, n: int, seed: int = 0) -> dict:
+    """The Data row's property MAE: ``scorer``'s classifier on ``n`` real molecules (EDM's
+    "L-bound"; :meth:`stomax.conditional.PropertyMAE.lower_bound`).  Cached in
+    ``OUT/classifier_bound.json``."""
+    cache = store.root / "classifier_bound.json"
+    key = config_hash({"classifier": scorer.id, "n": n, "seed": seed, "version": _version()})
+    cached = _cached(cache, key, "bound")
+    if cached is not None:
+        return cached
+    bound = scorer.lower_bound(n, seed)
+    write_json_atomic(cache, {"cache_key": key, "bound": bound})
+    return bound

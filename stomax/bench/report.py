@@ -48,6 +48,7 @@ def build_rows(plan: BenchPlan, evaluated: dict[str, dict], labels: dict[str, st
         row["sampling_seconds"] = ev.get("sampling_seconds")
         row["env"] = ev.get("env")
         row["model_info"] = ev.get("model_info") or plan.model_infos.get(plan.labels[i])
+        row["property_mae"] = ev.get("property_mae")  # a conditional model's, with --classifier
         rows.append(row)
     return rows
 
@@ -83,10 +84,12 @@ def markdown(rows: Sequence[dict], title: str, data: dict | None = None) -> str:
     metric_cols = list(TABLE_COLUMNS)
     if any(r.get("novelty") is not None for r in rows):
         metric_cols.append(("Novel (%)", "novelty"))
+    maes = _mae_columns(rows, data)
     cols = (["Model"] if many_models else []) + ["Sampler"] + (["Steps"] if many_steps else []) \
-        + [c for c, _ in metric_cols] + ["n"]
+        + [c for c, _ in metric_cols] + [f"MAE({p})" for p in maes] + ["n"]
+    n_metric = len(metric_cols) + len(maes)
     lines = [f"**{title}**", "", "| " + " | ".join(cols) + " |",
-             "|" + "|".join(["---"] * (len(cols) - len(metric_cols) - 1) + ["---:"] * (len(metric_cols) + 1)) + "|"]
+             "|" + "|".join(["---"] * (len(cols) - n_metric - 1) + ["---:"] * (n_metric + 1)) + "|"]
     models = list(dict.fromkeys(r["model"] for r in rows))
     steps_order = list(dict.fromkeys(r["steps"] for r in rows))
     rows = sorted(rows, key=lambda r: (models.index(r["model"]), steps_order.index(r["steps"])))  # stable
@@ -95,11 +98,11 @@ def markdown(rows: Sequence[dict], title: str, data: dict | None = None) -> str:
         lead = (["Data"] if many_models else []) + (["–"] if many_models else ["Data"]) \
             + (["–"] if many_steps else [])
         lines.append("| " + " | ".join(lead + [_pct(data, k, False) for _, k in metric_cols]
-                                        + [str(data.get("n_molecules"))]) + " |")
+                                        + [_mae(data, p) for p in maes] + [str(data.get("n_molecules"))]) + " |")
     for r in rows:
         cells = ([r["model"]] if many_models else []) + [r["label"]] \
             + ([steps_label(r["steps"])] if many_steps else [])
-        cells += [_pct(r, k, with_std) for _, k in metric_cols]
+        cells += [_pct(r, k, with_std) for _, k in metric_cols] + [_mae(r, p) for p in maes]
         n = str(r["n"])
         if not r["complete"]:
             n += f"/{r['n_expected']}*"
@@ -115,9 +118,44 @@ def markdown(rows: Sequence[dict], title: str, data: dict | None = None) -> str:
                       "(sum over shards; scoring not included)."]
     if data is not None:
         lines += ["", f"Data: {data['source']}, scored the same way."]
+    lines += _mae_notes(rows, data, maes)
     if with_std:
         lines += ["", "± : standard deviation over seeds; the value is computed on all seeds' molecules together."]
     return "\n".join(lines) + "\n"
+
+
+def _mae_columns(rows: Sequence[dict], data: dict | None) -> list[str]:
+    """Properties with a classifier MAE in the table (a conditional model benched with --classifier)."""
+    found = [(r.get("property_mae") or {}).get("property") for r in [*rows, data or {}]]
+    return list(dict.fromkeys(p for p in found if p))
+
+
+def _mae(row: dict, prop: str) -> str:
+    m = row.get("property_mae") or {}
+    return "–" if m.get("property") != prop or m.get("mae") is None else f"{m['mae']:.3g}"
+
+
+def _mae_notes(rows: Sequence[dict], data: dict | None, maes: list[str]) -> list[str]:
+    """What the MAE columns are, or (a conditional model without --classifier) what they need."""
+    from ..conditional import UNITS
+
+    conditioned = list(dict.fromkeys(p for r in rows for p in ((r.get("model_info") or {}).get("conditioning") or [])))
+    out = []
+    for p in maes:
+        unit = f" in {UNITS[p]}" if p in UNITS else ""
+        excluded = sum((r.get("property_mae") or {}).get("n_excluded") or 0 for r in rows)
+        out += ["", f"MAE({p}){unit}: a property classifier's prediction on each generated molecule against "
+                    f"the {p} it was conditioned on (targets from the model's own property distribution, per "
+                    f"molecule from (seed, index); EDM's Table 3)"
+                    + (f"; {excluded} molecule(s) with non-finite coordinates left out" if excluded else "")
+                    + (f"; Data: the classifier on {data['property_mae']['source']} (EDM's L-bound)"
+                       if data and (data.get("property_mae") or {}).get("property") == p else "") + "."]
+    missing = [p for p in conditioned if p not in maes]
+    if missing:
+        out += ["", f"MAE({', '.join(missing)}): the model is conditioned on {', '.join(missing)}; the MAE needs "
+                    "a property classifier: --classifier DIR (trained with EDM's qm9/property_prediction; "
+                    f"`stomax demo-model --classifier {missing[0]} --out DIR` writes a small one)."]
+    return out
 
 
 def to_csv(rows: Sequence[dict]) -> str:

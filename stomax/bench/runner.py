@@ -10,7 +10,7 @@ from typing import Callable, Sequence
 
 from .._log import upstream_output
 from ..errors import StomaxError
-from .evaluation import training_sample_row
+from .evaluation import classifier_lower_bound, training_sample_row
 from .evaluation import evaluate_cell
 from .executors import EXECUTORS, check_ray_address, import_ray, run_local, run_ray
 from .grid import BenchConfigError, expand, parse_param, parse_samplers, parse_seeds, parse_steps
@@ -70,10 +70,13 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
               device: str = "cpu", plugins: Sequence[str] = (), ray_address: str | None = None,
               ray_num_cpus: int | None = None, threads: int | None = 1,
               novelty: bool = False, data_row: bool = True, molecules: int = MOLECULES_DRAWN,
+              classifier: str | Path | None = None,
               progress: bool = True, echo: Callable[[str], None] = print) -> dict:
     """Run (or resume) a bench and write its reports.  Returns ``{"out", "rows", "markdown",
     "figures", "sampled", "reused"}``.  ``molecules``: write ``OUT/molecules/<row>.sdf`` and a
-    PNG of the first ``molecules`` molecules per row (0: the SDF only, None: neither)."""
+    PNG of the first ``molecules`` molecules per row (0: the SDF only, None: neither).
+    ``classifier``: a property classifier directory (EDM's ``qm9/property_prediction``): the
+    table gets ``MAE(<property>)`` for a conditional model's rows."""
     if executor not in EXECUTORS:
         raise BenchConfigError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     if executor == "ray":
@@ -172,9 +175,20 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
                 run_ray([t for tasks in todo for t in tasks], plugins=list(plugins), address=ray_address,
                         num_cpus=ray_num_cpus, progress=progress)
     result = render_report(store.root, protocol=protocol, novelty=novelty, data_row=data_row,
-                           molecules=molecules, progress=progress, echo=echo)
+                           molecules=molecules, classifier=classifier, progress=progress, echo=echo)
     result.update(sampled=n_todo, reused=reused)
     return result
+
+
+def _property_mae(classifier, plan, store):
+    """The ``--classifier DIR`` scorer, built with the code of the run's EDM-family checkout
+    (else ``$STOMAX_EDM_REPO``); what its code prints goes to ``OUT/bench.log``."""
+    from ..conditional import PropertyMAE
+
+    checkout = next((m.checkout for m in plan.models if m.adapter in ("edm", "unigem") and m.checkout),
+                    None) or os.environ.get("STOMAX_EDM_REPO") or None
+    with upstream_output(store.root / UPSTREAM_LOG, f"loading --classifier {classifier}"):
+        return PropertyMAE(checkout, classifier)
 
 
 def _printed(text: str) -> list[str]:
@@ -205,9 +219,11 @@ def _keep_upstream_log(text: str, dest: Path, echo) -> None:
 
 def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = False,
                   data_row: bool = True, plugins: Sequence[str] = (), molecules: int | None = MOLECULES_DRAWN,
+                  classifier: str | Path | None = None,
                   progress: bool = True, echo: Callable[[str], None] = print) -> dict:
     """Score the shards in ``out`` (merged per cell) and (re)write results.{json,md,csv} and the
-    interpolation figure.  Needs no model: only ``bench.json`` and the shards."""
+    interpolation figure.  Needs no model: only ``bench.json`` and the shards (and, with
+    ``classifier``, the EDM checkout its code comes from)."""
     load_plugins(plugins)
     store = Store(out)
     record = store.read_run()
@@ -218,6 +234,7 @@ def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = Fal
     run_hash = record["run_hash"]
     labels = {r["key"]: r["label"] for r in record["rows"]}
     reference, ref_id = _reference(novelty, plan.dataset)
+    scorer = _property_mae(classifier, plan, store) if classifier is not None else None
     from tqdm.auto import tqdm
 
     evaluated = {}
@@ -228,11 +245,13 @@ def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = Fal
             mols = (folder / f"{name}.sdf", folder / f"{name}.png", int(molecules))
         evaluated[key] = evaluate_cell(store, plan.shards_of_key(key), dataset=plan.dataset,
                                        protocol=protocol, reference_smiles=reference, reference_id=ref_id,
-                                       run_hash=run_hash, molecules=mols)
+                                       run_hash=run_hash, molecules=mols, property_mae=scorer)
     rows = build_rows(plan, evaluated, labels, run_hash)
     figures = draw_interpolation(rows, store.root, title=plan.dataset.upper())
     n_data = max(plan.n_samples * len(plan.seeds), DATA_ROW_MOLECULES)
     data = training_sample_row(store, plan.dataset, n_data, protocol=protocol) if data_row else None
+    if data is not None and scorer is not None:
+        data = {**data, "property_mae": classifier_lower_bound(store, scorer, n_data)}
     rep = write_reports(store, plan, rows, run_hash=run_hash, protocol=protocol, figures=figures,
                         data=data)
     echo(rep["markdown"])

@@ -44,6 +44,12 @@ RUN_FILE = "bench.json"
 SHARD_DIR = "shards"
 FORMAT = 1
 ARRAY_KEYS = ("positions", "atom_types", "node_mask", "charges")
+#: per-molecule arrays a shard may hold besides: a conditional model's targets (``target_alpha``)
+TARGET_PREFIX = "target_"
+
+
+def target_keys(arrays) -> list[str]:
+    return [k for k in arrays if str(k).startswith(TARGET_PREFIX)]
 
 
 class BenchStoreError(StomaxError, RuntimeError):
@@ -86,6 +92,7 @@ def write_molecules_npz(path: Path, arrays: dict) -> None:
     mask = np.asarray(arrays["node_mask"], dtype=bool)
     charges = arrays.get("charges")
     charges = None if charges is None else np.asarray(charges)
+    extra = {k: np.asarray(arrays[k], dtype=np.float64) for k in target_keys(arrays)}
     with atomic_path(path, suffix=".npz") as tmp:
         writer = None
         try:
@@ -93,16 +100,16 @@ def write_molecules_npz(path: Path, arrays: dict) -> None:
         except Exception:  # noqa: BLE001 - the evaluator is optional here
             writer = None
         if writer is not None:
-            writer(tmp, pos, types, mask, charges=charges)
+            writer(tmp, pos, types, mask, charges=charges, per_molecule=extra)
         else:
-            extra = {} if charges is None else {"charges": charges}
+            extra.update({} if charges is None else {"charges": charges})
             np.savez(tmp, positions=pos, atom_types=types, node_mask=mask, **extra)
 
 
 def read_molecules_npz(path: Path) -> dict:
     try:
         with np.load(path, allow_pickle=False) as z:
-            out = {k: z[k] for k in ARRAY_KEYS if k in z.files}
+            out = {k: z[k] for k in (*ARRAY_KEYS, *target_keys(z.files)) if k in z.files}
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as exc:
         raise BenchStoreError(f"{path}: unreadable ({type(exc).__name__}: {exc}); {RESAMPLE_HINT}") from exc
     missing = [k for k in ARRAY_KEYS[:3] if k not in out]

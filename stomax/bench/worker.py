@@ -16,7 +16,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .grid import Cell, canonical
-from .store import ARRAY_KEYS, BenchStoreError, ShardRef, Store, utcnow
+from .store import ARRAY_KEYS, BenchStoreError, ShardRef, Store, target_keys, utcnow
 
 #: describe_model() keys that must agree between the driver and every worker
 IDENTITY_KEYS = ("checkpoint_sha256", "upstream_commit", "dataset")
@@ -90,6 +90,11 @@ def check_arrays(out: Any, count: int, adapter_name: str) -> dict:
                               f"and node_mask (M, N); got {pos.shape}, {types.shape}, {mask.shape}")
     if pos.shape[0] != count:
         raise BenchStoreError(f"adapter {adapter_name!r}: asked for {count} molecules, got {pos.shape[0]}")
+    for k in target_keys(out):  # a conditional model's targets, one value per molecule
+        arrays[k] = np.asarray(out[k], dtype=np.float64)
+        if arrays[k].shape != (count,):
+            raise BenchStoreError(f"adapter {adapter_name!r}: {k} must hold one value per molecule "
+                                  f"({count},), got {arrays[k].shape}")
     return arrays
 
 

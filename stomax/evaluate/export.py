@@ -113,8 +113,11 @@ def report_mols(report: Report, positions, atom_types, node_mask=None, formal_ch
         yield out
 
 
-def write_sdf(path, report: Report, positions, atom_types, node_mask=None, formal_charges=None) -> int:
-    """Write every molecule of ``report`` (see the module docstring); returns the count."""
+def write_sdf(path, report: Report, positions, atom_types, node_mask=None, formal_charges=None,
+              properties=None) -> int:
+    """Write every molecule of ``report`` (see the module docstring); returns the count.
+    ``properties``: more SDF properties, name -> one value per molecule (a conditional
+    model's ``stomax_target_<property>``)."""
     Chem = _rdkit()
     path = os.fspath(path)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
@@ -126,6 +129,8 @@ def write_sdf(path, report: Report, positions, atom_types, node_mask=None, forma
     try:
         for mol in report_mols(report, positions, atom_types, node_mask, formal_charges,
                            aromatic_bond_type=report.protocol == "revisited"):
+            for name, values in (properties or {}).items():
+                mol.SetProp(name, f"{float(values[mol.GetIntProp('stomax_index')]):.6g}")
             w.write(mol)
             count += 1
     finally:

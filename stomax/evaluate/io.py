@@ -242,11 +242,12 @@ def check_input_file(path) -> None:
         raise MoleculeFileError(f"{path}: not readable (permission denied); fix its permissions")
 
 
-def write_npz(path, positions, atom_types, node_mask, charges=None) -> None:
+def write_npz(path, positions, atom_types, node_mask, charges=None, per_molecule=None) -> None:
     """Write a molecule arrays file (validated first).
 
     atom_types may be (M,N) indices or an (M,N,K) one-hot (stored as
-    ``one_hot``)."""
+    ``one_hot``); ``per_molecule``: more (M,) arrays by name (a conditional
+    model's targets, ``target_<property>``)."""
     P = np.asarray(_to_numpy(positions))
     A = np.asarray(_to_numpy(atom_types))
     mask = np.asarray(_to_numpy(node_mask))
@@ -273,6 +274,11 @@ def write_npz(path, positions, atom_types, node_mask, charges=None) -> None:
         if C.shape != P.shape[:2]:
             raise ValueError(f"charges shape {C.shape} does not match positions {P.shape}")
         out["charges"] = C
+    for key, v in (per_molecule or {}).items():
+        v = np.asarray(_to_numpy(v))
+        if v.shape != P.shape[:1] or key in out:
+            raise ValueError(f"per-molecule array {key!r} must be ({P.shape[0]},), got {v.shape}")
+        out[key] = v
     path = os.fspath(path)
     if not path.endswith(".npz"):
         path += ".npz"
@@ -334,6 +340,9 @@ def concat_arrays(parts) -> dict:
             pad = [(0, 0), (0, N - a.shape[1])] + [(0, 0)] * (a.ndim - 2)
             arrs.append(np.pad(a, pad, constant_values=fill) if N != a.shape[1] else a)
         out[key] = np.concatenate(arrs, axis=0)
+    for key in parts[0]:  # per-molecule values (targets of a conditional model) kept by every part
+        if str(key).startswith("target_") and all(key in p for p in parts):
+            out[key] = np.concatenate([np.asarray(p[key]) for p in parts])
     return out
 
 
