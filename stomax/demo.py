@@ -218,10 +218,10 @@ def write_demo_model(repo: str, checkout, out, *, train_steps: int | None = None
             raise DemoError(f"--conditioning {conditioning!r}: choose one of {', '.join(CONDITIONING_PROPERTIES)} "
                             "(EDM's conditional properties)")
         cond = dict(dataset="qm9_second_half", conditioning=[conditioning], context_node_nf=1,
-                    include_charges=False, normalize_factors=[1, 8, 1], filter_n_atoms=0)
+                    include_charges=False, normalize_factors=[1, 8, 1])
+        filter_n_atoms = 0
     args = tiny_args(repo, nf=nf, n_layers=n_layers, exp_name="stomax_demo", datadir=str(datadir),
-                     batch_size=int(batch_size), filter_n_atoms=int(filter_n_atoms), **cond)
-    args.filter_n_atoms = args.filter_n_atoms or None
+                     batch_size=int(batch_size), filter_n_atoms=int(filter_n_atoms) or None, **cond)
     model, nodes_dist, _ = build_model(root, args, seed=seed, flavour=repo)
     losses = train(root, model, nodes_dist, args, train_steps, seed=seed, progress=progress) if train_steps else []
     path = save_model_dir(model, args, out)

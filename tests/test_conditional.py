@@ -212,3 +212,32 @@ def test_a_bad_classifier_directory_is_one_line(cond, tmp_path):
 
     with pytest.raises(ConditionalError, match="not a property classifier of EDM's qm9/property_prediction"):
         PropertyMAE(cond[0], tmp_path)
+
+
+def test_unigem_conditional_model_gets_its_context_everywhere(tmp_path):
+    """UniGEM's conditional models (``--conditioning alpha``, no property head) are EDM's path:
+    loaded with UniGEM's own property distribution, every network call of the patched chain and
+    the decode gets the molecule's context, and the targets are the same per-molecule draws."""
+    from conftest import upstream_repo
+    from stomax_adapters import unigem
+
+    root = upstream_repo("unigem")
+    args = upstream_models.tiny_args("unigem", "qm9_second_half", conditioning=["alpha"], context_node_nf=1,
+                                     property_pred=0, filter_n_atoms=None, timesteps=20)
+    try:
+        m, _, _ = upstream_models.build_model(root, args, flavour="unigem")
+        upstream_models.save_model_dir(m, args, tmp_path / "m")
+        loaded = unigem.ADAPTER.load_model(tmp_path / "m", root)
+        seen, phi = [], loaded.module.phi
+
+        def spy(x, t, node_mask, edge_mask, context, *a, **k):
+            seen.append(None if context is None else context.shape[:2] == x.shape[:2])
+            return phi(x, t, node_mask, edge_mask, context, *a, **k)
+
+        loaded.module.phi = spy
+        res = unigem.ADAPTER.sample_molecules(loaded, 4, stomax.sampler("stomax"), seed=1, batch_size=4)
+    finally:
+        compat.forget_checkout(root)
+    n_sizes = len(set(res["node_mask"].sum(1).tolist()))
+    assert len(seen) == 21 * n_sizes and all(s is True for s in seen)
+    assert loaded.describe["conditioning"] == ["alpha"] and res["target_alpha"].shape == (4,)

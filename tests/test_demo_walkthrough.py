@@ -160,3 +160,55 @@ def test_readme_geobfn_walkthrough_with_geobfns_own_script(tmp_path):
     assert "atm_stable" in out and "restored" in res.stdout
     assert res.stdout.rstrip().splitlines()[-1].startswith("restored")
     assert _git(clone, "status", "--porcelain") == ""
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_readme_conditional_walkthrough_with_edms_own_eval_conditional(tmp_path):
+    """The README's conditional block, as written, on a fresh clone: a demo model conditioned
+    on alpha and a demo alpha classifier, `stomax patch`, EDM's own eval_conditional_qm9.py
+    (--task edm) samples with StoMax (banner) and prints the classifier's MAE, and unpatch leaves
+    the clone clean."""
+    clone = _fresh_clone(upstream_repo("edm"), tmp_path / "edm")
+    env = dict(os.environ, STOMAX_EDM_REPO=str(clone), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    env.pop("STOMAX_PATCH", None)
+    script = f'set -euo pipefail\nstomax() {{ "{sys.executable}" -m stomax "$@"; }}\n' \
+        f'python() {{ "{sys.executable}" "$@"; }}\n' + _walkthrough_block("conditional demo walk-through")
+    res = subprocess.run(["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True,
+                         timeout=900)
+    out = res.stdout + res.stderr
+    print("\n".join(ln for ln in out.splitlines() if ln.startswith(("stomax:", "wrote", "patched", "restored",
+                                                                     "Loss classifier"))))
+    assert res.returncode == 0, out[-4000:]
+    assert "stomax: edm EnVariationalDiffusion samples with stomax" in res.stderr
+    assert "wrote a edm demo model (conditioned on alpha, " in res.stdout
+    assert "wrote an edm alpha property classifier (" in res.stdout
+    mae = re.search(r"Loss classifier on Generated samples: (\S+)", res.stdout)
+    assert mae and float(mae.group(1)) > 0
+    work = tmp_path / "cond-demo" / "outputs"
+    assert sorted(p.name for p in (work / "class_alpha").iterdir()) == ["args.pickle", "best_checkpoint.npy"]
+    with open(work / "cond_alpha" / "args.pickle", "rb") as fh:
+        args = pickle.load(fh)
+    assert args.conditioning == ["alpha"] and args.dataset == "qm9_second_half" and args.context_node_nf == 1
+    assert res.stdout.rstrip().splitlines()[-1].startswith("restored")
+    assert _git(clone, "status", "--porcelain") == ""
+
+
+def test_demo_model_refuses_conditional_combinations_it_cannot_build(tmp_path):
+    from stomax.demo import demo_command
+
+    fake = tmp_path / "unigem" / "equivariant_diffusion"
+    fake.mkdir(parents=True)
+    (fake / "en_diffusion.py").write_text("")
+    r = CliRunner().invoke(demo_command, ["--repo", "unigem", "--checkout", str(tmp_path / "unigem"),
+                                          "--out", str(tmp_path / "m"), "--conditioning", "alpha"])
+    assert r.exit_code != 0 and "conditional demo models are built for edm, not unigem" in r.output
+    r = CliRunner().invoke(demo_command, ["--classifier", "alpha", "--repo", "geobfn", "--checkout", str(tmp_path),
+                                          "--out", str(tmp_path / "m")])
+    assert r.exit_code != 0 and "--classifier writes an EDM property classifier" in r.output
+    r = CliRunner().invoke(demo_command, ["--classifier", "alpha", "--checkout", str(tmp_path),
+                                          "--out", str(tmp_path / "m")])
+    assert r.exit_code != 0 and "not an EDM checkout (no qm9/property_prediction/main_qm9_prop.py)" in r.output
+    r = CliRunner().invoke(demo_command, ["--out", str(tmp_path / "m")])
+    assert r.exit_code != 0 and "--repo is needed" in r.output
+    assert "Traceback" not in r.output and not (tmp_path / "m").exists()

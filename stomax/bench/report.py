@@ -161,13 +161,16 @@ def _mae_notes(rows: Sequence[dict], data: dict | None, maes: list[str]) -> list
 def to_csv(rows: Sequence[dict]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
+    maes = _mae_columns(rows, None)  # a conditional model benched with --classifier: one column each
     w.writerow(["model", "sampler", "label", "params", "steps", "seeds", "n", "complete", *CSV_METRICS,
-                "dataset", "protocol", "stomax_version", "row_key"])
+                "dataset", "protocol", "stomax_version", "row_key", *[f"mae_{p}" for p in maes]])
     for r in rows:
+        mae = [("" if (r.get("property_mae") or {}).get("property") != p else r["property_mae"].get("mae"))
+               for p in maes]
         w.writerow([r["model"], r["sampler"], r["label"], canonical_json(r["params"]), steps_label(r["steps"]),
                     " ".join(map(str, r["seeds"])), r["n"], r["complete"],
                     *[("" if r.get(k) is None else r[k]) for k in CSV_METRICS],
-                    r.get("dataset"), r.get("protocol"), r.get("stomax_version"), r["row_key"]])
+                    r.get("dataset"), r.get("protocol"), r.get("stomax_version"), r["row_key"], *mae])
     return buf.getvalue()
 
 
