@@ -46,21 +46,28 @@ def _fresh_clone(src: Path, dst: Path) -> Path:
     return dst
 
 
+def _run_block(marker: str, cwd: Path, env: dict, show=("stomax:", "wrote", "patched", "restored")):
+    """Run the README block after ``marker`` with bash, as written, in ``cwd``; ``stomax`` and
+    ``python`` are this interpreter's (a console script may belong to another install).  Prints
+    the lines starting with ``show``; returns ``(completed process, stdout + stderr)``."""
+    env = dict(env, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    env.pop("STOMAX_PATCH", None)
+    script = f'set -euo pipefail\nstomax() {{ "{sys.executable}" -m stomax "$@"; }}\n' \
+        f'python() {{ "{sys.executable}" "$@"; }}\n' + _walkthrough_block(marker)
+    res = subprocess.run(["bash", "-c", script], cwd=cwd, env=env, capture_output=True, text=True, timeout=900)
+    out = res.stdout + res.stderr
+    print("\n".join(ln for ln in out.splitlines() if ln.startswith(tuple(show))))
+    return res, out
+
+
 @pytest.mark.integration
 @pytest.mark.slow
 def test_readme_demo_walkthrough_on_a_fresh_edm_clone(tmp_path):
     src = upstream_repo("edm")
     clone = _fresh_clone(src, tmp_path / "edm")
     assert _git(clone, "status", "--porcelain") == ""
-    env = dict(os.environ, STOMAX_EDM_REPO=str(clone), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    env.pop("STOMAX_PATCH", None)
-    # `stomax` is this interpreter's stomax (the console script may belong to another install)
-    script = f'set -euo pipefail\nstomax() {{ "{sys.executable}" -m stomax "$@"; }}\n' + _walkthrough_block()
-    res = subprocess.run(["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True,
-                         timeout=900)
-    out = res.stdout + res.stderr
-    print("\n".join(ln for ln in out.splitlines() if ln.startswith(("stomax:", "wrote", "patched", "restored",
-                                                                     "Overview"))))
+    res, out = _run_block("demo walk-through", tmp_path, dict(os.environ, STOMAX_EDM_REPO=str(clone)),
+                          ("stomax:", "wrote", "patched", "restored", "Overview"))
     assert res.returncode == 0, out[-4000:]
     assert "stomax: edm EnVariationalDiffusion samples with stomax" in res.stderr
     assert "wrote a edm demo model (20,690 parameters, trained 100 steps" in res.stdout
@@ -86,6 +93,18 @@ def test_demo_model_refuses_what_it_cannot_build(tmp_path):
     r = CliRunner().invoke(demo_command, ["--repo", "unigem", "--checkout", str(tmp_path / "unigem"),
                                           "--out", str(tmp_path / "m"), "--train-steps", "5"])
     assert r.exit_code != 0 and "brief training is implemented for EDM" in r.output
+    r = CliRunner().invoke(demo_command, ["--repo", "unigem", "--checkout", str(tmp_path / "unigem"),
+                                          "--out", str(tmp_path / "m"), "--conditioning", "alpha"])
+    assert r.exit_code != 0 and "conditional demo models are built for edm, not unigem" in r.output
+    r = CliRunner().invoke(demo_command, ["--classifier", "alpha", "--repo", "geobfn", "--checkout", str(tmp_path),
+                                          "--out", str(tmp_path / "m")])
+    assert r.exit_code != 0 and "--classifier writes an EDM property classifier" in r.output
+    r = CliRunner().invoke(demo_command, ["--classifier", "alpha", "--checkout", str(tmp_path),
+                                          "--out", str(tmp_path / "m")])
+    assert r.exit_code != 0 and "not an EDM checkout (no qm9/property_prediction/main_qm9_prop.py)" in r.output
+    r = CliRunner().invoke(demo_command, ["--out", str(tmp_path / "m")])
+    assert r.exit_code != 0 and "--repo is needed" in r.output
+    assert "Traceback" not in r.output and not (tmp_path / "m").exists()
     r = CliRunner().invoke(demo_command, ["--repo", "edm", "--out", str(tmp_path / "m")],
                            env={"STOMAX_EDM_REPO": ""})
     assert r.exit_code != 0 and "--checkout DIR is needed (or set STOMAX_EDM_REPO)" in r.output
@@ -145,16 +164,8 @@ def test_readme_geobfn_walkthrough_with_geobfns_own_script(tmp_path):
         pytest.skip(f"GeoBFN's own script needs {', '.join(missing)} (pip install pytorch_lightning "
                     "torch_geometric torchdiffeq absl-py wandb)")
     clone = _fresh_clone(upstream_repo("geobfn"), tmp_path / "GeoBFN")
-    env = dict(os.environ, STOMAX_GEOBFN_REPO=str(clone), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1",
-               WANDB_MODE="offline", WANDB_SILENT="true")
-    env.pop("STOMAX_PATCH", None)
-    script = f'set -euo pipefail\nstomax() {{ "{sys.executable}" -m stomax "$@"; }}\n' \
-        f'python() {{ "{sys.executable}" "$@"; }}\n' + _walkthrough_block("geobfn demo walk-through")
-    res = subprocess.run(["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True,
-                         timeout=900)
-    out = res.stdout + res.stderr
-    print("\n".join(ln for ln in out.splitlines() if ln.startswith(("stomax:", "wrote", "patched", "restored"))
-                    or "atm_stable" in ln))
+    env = dict(os.environ, STOMAX_GEOBFN_REPO=str(clone), WANDB_MODE="offline", WANDB_SILENT="true")
+    res, out = _run_block("geobfn demo walk-through", tmp_path, env)
     assert res.returncode == 0, out[-4000:]
     assert "stomax: geobfn bfn4MolEGNN samples with stomax" in res.stderr
     assert "atm_stable" in out and "restored" in res.stdout
@@ -170,15 +181,8 @@ def test_readme_conditional_walkthrough_with_edms_own_eval_conditional(tmp_path)
     (--task edm) samples with StoMax (banner) and prints the classifier's MAE, and unpatch leaves
     the clone clean."""
     clone = _fresh_clone(upstream_repo("edm"), tmp_path / "edm")
-    env = dict(os.environ, STOMAX_EDM_REPO=str(clone), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    env.pop("STOMAX_PATCH", None)
-    script = f'set -euo pipefail\nstomax() {{ "{sys.executable}" -m stomax "$@"; }}\n' \
-        f'python() {{ "{sys.executable}" "$@"; }}\n' + _walkthrough_block("conditional demo walk-through")
-    res = subprocess.run(["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True,
-                         timeout=900)
-    out = res.stdout + res.stderr
-    print("\n".join(ln for ln in out.splitlines() if ln.startswith(("stomax:", "wrote", "patched", "restored",
-                                                                     "Loss classifier"))))
+    res, out = _run_block("conditional demo walk-through", tmp_path, dict(os.environ, STOMAX_EDM_REPO=str(clone)),
+                          ("stomax:", "wrote", "patched", "restored", "Loss classifier"))
     assert res.returncode == 0, out[-4000:]
     assert "stomax: edm EnVariationalDiffusion samples with stomax" in res.stderr
     assert "wrote a edm demo model (conditioned on alpha, " in res.stdout
@@ -193,22 +197,3 @@ def test_readme_conditional_walkthrough_with_edms_own_eval_conditional(tmp_path)
     assert res.stdout.rstrip().splitlines()[-1].startswith("restored")
     assert _git(clone, "status", "--porcelain") == ""
 
-
-def test_demo_model_refuses_conditional_combinations_it_cannot_build(tmp_path):
-    from stomax.demo import demo_command
-
-    fake = tmp_path / "unigem" / "equivariant_diffusion"
-    fake.mkdir(parents=True)
-    (fake / "en_diffusion.py").write_text("")
-    r = CliRunner().invoke(demo_command, ["--repo", "unigem", "--checkout", str(tmp_path / "unigem"),
-                                          "--out", str(tmp_path / "m"), "--conditioning", "alpha"])
-    assert r.exit_code != 0 and "conditional demo models are built for edm, not unigem" in r.output
-    r = CliRunner().invoke(demo_command, ["--classifier", "alpha", "--repo", "geobfn", "--checkout", str(tmp_path),
-                                          "--out", str(tmp_path / "m")])
-    assert r.exit_code != 0 and "--classifier writes an EDM property classifier" in r.output
-    r = CliRunner().invoke(demo_command, ["--classifier", "alpha", "--checkout", str(tmp_path),
-                                          "--out", str(tmp_path / "m")])
-    assert r.exit_code != 0 and "not an EDM checkout (no qm9/property_prediction/main_qm9_prop.py)" in r.output
-    r = CliRunner().invoke(demo_command, ["--out", str(tmp_path / "m")])
-    assert r.exit_code != 0 and "--repo is needed" in r.output
-    assert "Traceback" not in r.output and not (tmp_path / "m").exists()

@@ -129,3 +129,19 @@ def test_report_without_bonds_is_refused_clearly(arrays):
     rep = Report.from_dict(evaluate(P[:2], T[:2], M[:2]).to_dict(molecules=True))
     with pytest.raises(ValueError, match="evaluate the molecules again"):
         next(report_mols(rep, P[:2], T[:2], M[:2]))
+
+
+def test_png_draws_a_molecule_whose_highlight_rdkit_cannot_draw(tmp_path):
+    """A sampled molecule (a barely trained model's) on which RDKit's grid drawing fails when its
+    unstable atoms are highlighted ("Cannot normalize a zero length vector"): the PNG is still
+    written, without that molecule's highlight, and the SDF carries per-molecule properties."""
+    from rdkit import Chem
+
+    z = np.load(FIX / "undrawable_highlight.npz")
+    rep = evaluate(z["positions"], z["atom_types"], z["node_mask"], dataset="qm9")
+    assert write_png(tmp_path / "m.png", rep, z["positions"], z["atom_types"], z["node_mask"]) == 1
+    assert (tmp_path / "m.png").stat().st_size > 0
+    write_sdf(tmp_path / "m.sdf", rep, z["positions"], z["atom_types"], z["node_mask"],
+              properties={"stomax_target_alpha": np.array([81.25])})
+    (mol,) = Chem.SDMolSupplier(str(tmp_path / "m.sdf"), sanitize=False, removeHs=False)
+    assert mol.GetProp("stomax_target_alpha") == "81.25"

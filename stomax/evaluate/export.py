@@ -162,6 +162,15 @@ def _depiction(Chem, mol):
     return d, keep, unstable
 
 
+def _drawable(Draw, mol, highlight, size: int) -> bool:
+    try:
+        Draw.MolsToGridImage([mol], molsPerRow=1, subImgSize=(size, size), highlightAtomLists=[highlight],
+                             returnPNG=False)
+        return True
+    except RuntimeError:
+        return False
+
+
 def write_png(path, report: Report, positions, atom_types, node_mask=None, formal_charges=None, *,
               n: int = PNG_MOLECULES, per_row: int = PNG_PER_ROW, size: int = 260) -> int:
     """Draw the first ``n`` molecules as a grid; returns how many were drawn."""
@@ -171,11 +180,16 @@ def write_png(path, report: Report, positions, atom_types, node_mask=None, forma
     mols, legends, highlights = [], [], []
     for mol in report_mols(report, positions, atom_types, node_mask, formal_charges, limit=n):
         d, keep, unstable = _depiction(Chem, mol)
-        mols.append(d)
-        highlights.append([keep.index(k) for k in sorted(unstable) if k in keep])
+        marked = [keep.index(k) for k in sorted(unstable) if k in keep]
+        # RDKit cannot draw some broken geometries (highlighting a zero-length bond): drop what fails
+        marked = marked if _drawable(Draw, d, marked, size) else []
+        drawable = bool(marked) or _drawable(Draw, d, [], size)
+        mols.append(d if drawable else Chem.Mol())
+        highlights.append(marked)
         legends.append(f"#{mol.GetIntProp('stomax_index')} "
                        f"{'stable' if mol.GetIntProp('stomax_stable') else 'unstable'}, "
-                       f"{'valid' if mol.GetIntProp('stomax_valid') else 'invalid'}")
+                       f"{'valid' if mol.GetIntProp('stomax_valid') else 'invalid'}"
+                       + ("" if drawable else " (RDKit cannot draw it)"))
     if not mols:
         return 0
     img = Draw.MolsToGridImage(mols, molsPerRow=min(per_row, len(mols)), subImgSize=(size, size),
