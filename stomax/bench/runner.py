@@ -250,7 +250,9 @@ def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = Fal
     figures = draw_interpolation(rows, store.root, title=plan.dataset.upper())
     n_data = max(plan.n_samples * len(plan.seeds), DATA_ROW_MOLECULES)
     data = training_sample_row(store, plan.dataset, n_data, protocol=protocol) if data_row else None
-    if data is not None and scorer is not None:
+    conditioned = any(scorer is not None and scorer.property in (info or {}).get("conditioning", ())
+                      for info in plan.model_infos.values())
+    if data is not None and conditioned:  # the classifier's MAE on real molecules: EDM's L-bound
         data = {**data, "property_mae": classifier_lower_bound(store, scorer, n_data)}
     rep = write_reports(store, plan, rows, run_hash=run_hash, protocol=protocol, figures=figures,
                         data=data)
