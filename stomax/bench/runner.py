@@ -12,7 +12,7 @@ from typing import Callable, Sequence
 
 from .._log import upstream_output
 from ..errors import StomaxError
-from .evaluation import training_sample_row
+from .evaluation import classifier_lower_bound, training_sample_row
 from .evaluation import evaluate_cell
 from .executors import (EXECUTORS, RAY_TIMEOUT, BenchRayError, RayFailure, import_ray, ray_session, run_local,
                         run_ray)
@@ -73,13 +73,16 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
               device: str = "cpu", plugins: Sequence[str] = (), ray_address: str | None = None,
               ray_num_cpus: int | None = None, ray_timeout: float = RAY_TIMEOUT, threads: int | None = 1,
               novelty: bool = False, data_row: bool = True, molecules: int = MOLECULES_DRAWN,
+              classifier: str | Path | None = None,
               progress: bool = True, echo: Callable[[str], None] = print,
               command: Sequence[str] | None = None) -> dict:
     """Run (or resume) a bench and write its reports.  Returns ``{"out", "rows", "markdown",
     "figures", "sampled", "reused"}``.  ``molecules``: write ``OUT/molecules/<row>.sdf`` and a
     PNG of the first ``molecules`` molecules per row (0: the SDF only, None: neither).
-    ``command``: the command line that started the run (without ``--out``), quoted back as the
-    command that resumes when Ray fails under it."""
+    ``classifier``: a property classifier directory (EDM's ``qm9/property_prediction``): the
+    table gets ``MAE(<property>)`` for a conditional model's rows.  ``command``: the command
+    line that started the run (without ``--out``), quoted back as the command that resumes
+    when Ray fails under it."""
     if executor not in EXECUTORS:
         raise BenchConfigError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     if batch_size < 1:
@@ -98,7 +101,7 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
             executor=executor, device=device, plugins=plugins, ray_timeout=ray_timeout, threads=threads,
             progress=progress, echo=echo, command=command)
     result = render_report(root, protocol=protocol, novelty=novelty, data_row=data_row,
-                           molecules=molecules, progress=progress, echo=echo)
+                           molecules=molecules, classifier=classifier, progress=progress, echo=echo)
     result.update(sampled=n_todo, reused=reused)
     return result
 
@@ -228,6 +231,17 @@ def resume_command(command: Sequence[str] | None, out: Path) -> str:
     return shlex.join(words)
 
 
+def _property_mae(classifier, plan, store):
+    """The ``--classifier DIR`` scorer, built with the code of the run's EDM-family checkout
+    (else ``$STOMAX_EDM_REPO``); what its code prints goes to ``OUT/bench.log``."""
+    from ..conditional import PropertyMAE
+
+    checkout = next((m.checkout for m in plan.models if m.adapter in ("edm", "unigem") and m.checkout),
+                    None) or os.environ.get("STOMAX_EDM_REPO") or None
+    with upstream_output(store.root / UPSTREAM_LOG, f"loading --classifier {classifier}"):
+        return PropertyMAE(checkout, classifier)
+
+
 def _printed(text: str) -> list[str]:
     return [ln for ln in text.splitlines() if ln.strip() and not ln.startswith("--- ")]
 
@@ -256,9 +270,11 @@ def _keep_upstream_log(text: str, dest: Path, echo) -> None:
 
 def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = False,
                   data_row: bool = True, plugins: Sequence[str] = (), molecules: int | None = MOLECULES_DRAWN,
+                  classifier: str | Path | None = None,
                   progress: bool = True, echo: Callable[[str], None] = print) -> dict:
     """Score the shards in ``out`` (merged per cell) and (re)write results.{json,md,csv} and the
-    interpolation figure.  Needs no model: only ``bench.json`` and the shards."""
+    interpolation figure.  Needs no model: only ``bench.json`` and the shards (and, with
+    ``classifier``, the EDM checkout its code comes from)."""
     load_plugins(plugins)
     store = Store(out)
     record = store.read_run()
@@ -269,6 +285,7 @@ def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = Fal
     run_hash = record["run_hash"]
     labels = {r["key"]: r["label"] for r in record["rows"]}
     reference, ref_id = _reference(novelty, plan.dataset)
+    scorer = _property_mae(classifier, plan, store) if classifier is not None else None
     from tqdm.auto import tqdm
 
     evaluated = {}
@@ -279,11 +296,15 @@ def render_report(out: str | Path, *, protocol: str = "edm", novelty: bool = Fal
             mols = (folder / f"{name}.sdf", folder / f"{name}.png", int(molecules))
         evaluated[key] = evaluate_cell(store, plan.shards_of_key(key), dataset=plan.dataset,
                                        protocol=protocol, reference_smiles=reference, reference_id=ref_id,
-                                       run_hash=run_hash, molecules=mols)
+                                       run_hash=run_hash, molecules=mols, property_mae=scorer)
     rows = build_rows(plan, evaluated, labels, run_hash)
     figures = draw_interpolation(rows, store.root, title=plan.dataset.upper())
     n_data = max(plan.n_samples * len(plan.seeds), DATA_ROW_MOLECULES)
     data = training_sample_row(store, plan.dataset, n_data, protocol=protocol) if data_row else None
+    conditioned = any(scorer is not None and scorer.property in (info or {}).get("conditioning", ())
+                      for info in plan.model_infos.values())
+    if data is not None and conditioned:  # the classifier's MAE on real molecules: EDM's L-bound
+        data = {**data, "property_mae": classifier_lower_bound(store, scorer, n_data)}
     rep = write_reports(store, plan, rows, run_hash=run_hash, protocol=protocol, figures=figures,
                         data=data)
     echo(rep["markdown"])
