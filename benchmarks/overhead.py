@@ -63,7 +63,7 @@ def main() -> None:
     project = masked_projection(node_mask, 3)
 
     def hooked():  # what loop.step does around the network call: the step hook, mask, zero CoM
-        return project(hooks().step(state=state, eps_hat=eps, coeffs=coeffs, noise=z, sampler=default, history=None).x_s)
+        return project(hooks().step(state=state, eps_hat=eps, coeffs=coeffs, noise=z, sampler=default, history=None, denoise=None).x_s)
 
     ref = native_edm_step(x, eps, at, st_, as_, ss, z, node_mask)
     ours = hooked()

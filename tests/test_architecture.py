@@ -110,7 +110,7 @@ def test_step_hook_returns_typed_output():
 
     x, e = torch.randn(2, 4, 3), torch.randn(2, 4, 3)
     out = plugins.hooks().step(state=loop.StepState(x), eps_hat=e, coeffs=Coefficients(0.6, 0.8, 0.8, 0.6),
-                               noise=None, sampler=stomax.sampler("ddim"), history=None)
+                               noise=None, sampler=stomax.sampler("ddim"), history=None, denoise=None)
     assert isinstance(out, StepOutput)
     assert torch.allclose(out.x0_hat, (x - 0.8 * e) / 0.6) and torch.allclose(out.x_s, 0.8 * out.x0_hat + 0.6 * e)
 

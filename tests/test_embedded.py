@@ -366,7 +366,7 @@ def test_training_resumes_exactly_and_logs_its_phases(tmp_path, one_torch_thread
     phases = [json.loads(l) for l in (split / "phases.jsonl").read_text().splitlines()]
     assert [p["start_step"] for p in phases] == [0, 3]
     assert "--low-t" in phases[1]["argv"]
-    for bad, msg in (("gpu", "use cpu, cuda"), ("cuda:7", "CUDA is not available")):
+    for bad, msg in (("gpu", "use cpu, cuda"), ("cuda:7", "sees no CUDA device")):
         if msg == "CUDA is not available" and torch.cuda.is_available():
             continue
         with pytest.raises(SystemExit, match=msg):

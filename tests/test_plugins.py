@@ -47,11 +47,11 @@ def test_third_party_sampler_plugin():
         x = torch.ones(1, 3, 3)
         hook = plugins.hooks().step
         out = hook(state=StepState(x), eps_hat=torch.zeros_like(x), coeffs=Coefficients(0.5, 0.5, 0.6, 0.4),
-                   noise=None, sampler=s)
-        assert torch.equal(out.x_s, x * 0.25)
+                   noise=None, sampler=s, history=None, denoise=None)
+        assert torch.equal(out.x_s, x * 0.25)  # (its 5-argument step still works: pluggy passes what it takes)
         # built-in samplers still go through the built-in step
         out = hook(state=StepState(x), eps_hat=torch.zeros_like(x), coeffs=Coefficients(0.5, 0.5, 0.6, 0.4),
-                   noise=None, sampler=stomax.sampler("ddim"))
+                   noise=None, sampler=stomax.sampler("ddim"), history=None, denoise=None)
         assert torch.allclose(out.x_s, x * 0.6 / 0.5)
         r = CliRunner().invoke(cli, ["samplers"])
         assert "halfway" in r.output and "scale: factor" in r.output
