@@ -27,16 +27,14 @@ import datetime as _dt
 import json
 import os
 import re
-import zipfile
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
 
-from .._io import (atomic_path, clean_temporaries, os_error_message, set_aside, sha256_file,  # noqa: F401
-                   utc_stamp, write_json_atomic, write_text_atomic)
+from .._io import (NPZ_READ_ERRORS, atomic_path, clean_temporaries, os_error_message,  # noqa: F401
+                   set_aside, sha256_file, utc_stamp, write_json_atomic, write_text_atomic)
 from ..errors import OutputError, StomaxError
 from .grid import canonical, canonical_json
 
@@ -44,6 +42,12 @@ RUN_FILE = "bench.json"
 SHARD_DIR = "shards"
 FORMAT = 1
 ARRAY_KEYS = ("positions", "atom_types", "node_mask", "charges")
+#: per-molecule arrays a shard may hold besides: a conditional model's targets (``target_alpha``)
+TARGET_PREFIX = "target_"
+
+
+def target_keys(arrays) -> list[str]:
+    return [k for k in arrays if str(k).startswith(TARGET_PREFIX)]
 
 
 class BenchStoreError(StomaxError, RuntimeError):
@@ -86,6 +90,7 @@ def write_molecules_npz(path: Path, arrays: dict) -> None:
     mask = np.asarray(arrays["node_mask"], dtype=bool)
     charges = arrays.get("charges")
     charges = None if charges is None else np.asarray(charges)
+    extra = {k: np.asarray(arrays[k], dtype=np.float64) for k in target_keys(arrays)}
     with atomic_path(path, suffix=".npz") as tmp:
         writer = None
         try:
@@ -93,17 +98,17 @@ def write_molecules_npz(path: Path, arrays: dict) -> None:
         except Exception:  # noqa: BLE001 - the evaluator is optional here
             writer = None
         if writer is not None:
-            writer(tmp, pos, types, mask, charges=charges)
+            writer(tmp, pos, types, mask, charges=charges, per_molecule=extra)
         else:
-            extra = {} if charges is None else {"charges": charges}
+            extra.update({} if charges is None else {"charges": charges})
             np.savez(tmp, positions=pos, atom_types=types, node_mask=mask, **extra)
 
 
 def read_molecules_npz(path: Path) -> dict:
     try:
         with np.load(path, allow_pickle=False) as z:
-            out = {k: z[k] for k in ARRAY_KEYS if k in z.files}
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as exc:
+            out = {k: z[k] for k in (*ARRAY_KEYS, *target_keys(z.files)) if k in z.files}
+    except NPZ_READ_ERRORS as exc:
         raise BenchStoreError(f"{path}: unreadable ({type(exc).__name__}: {exc}); {RESAMPLE_HINT}") from exc
     missing = [k for k in ARRAY_KEYS[:3] if k not in out]
     if missing:
@@ -265,6 +270,12 @@ class Store:
                 return f"{npz.name} does not match the sha256 its manifest records"
         except OSError as exc:
             return f"{npz.name} is unreadable ({exc.strerror or exc})"
+        try:  # damaged before its manifest recorded it: a sound checksum of unreadable samples
+            arrays = read_molecules_npz(npz)
+        except BenchStoreError as exc:
+            return f"{npz.name} is unreadable ({exc.__cause__.__class__.__name__ if exc.__cause__ else exc})"
+        if len(arrays["positions"]) != ref.count:
+            return f"{npz.name} holds {len(arrays['positions'])} molecules, its name says {ref.count}"
         return None
 
     def set_aside(self, ref: ShardRef) -> list[Path]:

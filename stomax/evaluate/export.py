@@ -11,10 +11,12 @@ these are single bonds, as EDM gives RDKit) and, as SDF properties:
   the unstable atoms as ``index:element`` (0-based atom indices; absent when stable),
 * ``stomax_dataset``, ``stomax_protocol``.
 
-Under the revisited protocol the bonds it counts as aromatic are written as aromatic bonds (SDF
-bond type 4) and formal charges are set on the atoms, so the reference's own
+Under the revisited protocol the graph it scored is written — RDKit's bonds from 3D (or the
+length-band fallback's), aromatic bonds as SDF bond type 4, the formal charges RDKit assigned —
+so the reference's own
 ``compute_molecule_stability.py --sdf`` reads the same graph and gives the same stability.  Non-finite coordinates are written
-as 0 (the reason says so); an element the decoder lacks is written as a dummy atom ``*``.
+as 0 (the reason says so); an element the decoder lacks is written as a dummy atom ``*``
+(without a charge, which RDKit cannot write on a dummy atom; the reason names the element's index).
 
 ``write_png`` draws the first molecules (hydrogens shown in their heavy atom's label, as NH2, OH, except
 those that are unstable or not bound to exactly one heavy atom, which are drawn as atoms), unstable atoms highlighted, each legend ``#index stable|unstable,
@@ -69,6 +71,8 @@ def report_mols(report: Report, positions, atom_types, node_mask=None, formal_ch
         raise ValueError(f"{len(P)} molecules given but the report scored {len(report.molecules)}")
     FC = None if formal_charges is None else np.asarray(_to_numpy(formal_charges)).astype(np.int64)
     Pc, Tc, FCc = _compact(P, T, mask, FC)
+    if report.formal_charges is not None:  # revisited: the charges of the graph it scored
+        FCc = report.formal_charges
     bonds = report.bonds
     starts = np.searchsorted(bonds[:, 0], np.arange(len(P)))
     ends = np.searchsorted(bonds[:, 0], np.arange(len(P)), side="right")
@@ -80,7 +84,7 @@ def report_mols(report: Report, positions, atom_types, node_mask=None, formal_ch
         for k in range(n):
             t = int(Tc[m, k])
             atom = Chem.Atom(decoder[t] if 0 <= t < len(decoder) else 0)
-            if FCc is not None and FCc[m, k]:
+            if FCc is not None and FCc[m, k] and atom.GetAtomicNum():  # RDKit cannot write a charged dummy
                 atom.SetFormalCharge(int(FCc[m, k]))
             atom.SetNoImplicit(True)
             mol.AddAtom(atom)
@@ -113,8 +117,11 @@ def report_mols(report: Report, positions, atom_types, node_mask=None, formal_ch
         yield out
 
 
-def write_sdf(path, report: Report, positions, atom_types, node_mask=None, formal_charges=None) -> int:
-    """Write every molecule of ``report`` (see the module docstring); returns the count."""
+def write_sdf(path, report: Report, positions, atom_types, node_mask=None, formal_charges=None,
+              properties=None) -> int:
+    """Write every molecule of ``report`` (see the module docstring); returns the count.
+    ``properties``: more SDF properties, name -> one value per molecule (a conditional
+    model's ``stomax_target_<property>``)."""
     Chem = _rdkit()
     path = os.fspath(path)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
@@ -126,6 +133,8 @@ def write_sdf(path, report: Report, positions, atom_types, node_mask=None, forma
     try:
         for mol in report_mols(report, positions, atom_types, node_mask, formal_charges,
                            aromatic_bond_type=report.protocol == "revisited"):
+            for name, values in (properties or {}).items():
+                mol.SetProp(name, f"{float(values[mol.GetIntProp('stomax_index')]):.6g}")
             w.write(mol)
             count += 1
     finally:
@@ -157,6 +166,15 @@ def _depiction(Chem, mol):
     return d, keep, unstable
 
 
+def _drawable(Draw, mol, highlight, size: int) -> bool:
+    try:
+        Draw.MolsToGridImage([mol], molsPerRow=1, subImgSize=(size, size), highlightAtomLists=[highlight],
+                             returnPNG=False)
+        return True
+    except RuntimeError:
+        return False
+
+
 def write_png(path, report: Report, positions, atom_types, node_mask=None, formal_charges=None, *,
               n: int = PNG_MOLECULES, per_row: int = PNG_PER_ROW, size: int = 260) -> int:
     """Draw the first ``n`` molecules as a grid; returns how many were drawn."""
@@ -166,11 +184,16 @@ def write_png(path, report: Report, positions, atom_types, node_mask=None, forma
     mols, legends, highlights = [], [], []
     for mol in report_mols(report, positions, atom_types, node_mask, formal_charges, limit=n):
         d, keep, unstable = _depiction(Chem, mol)
-        mols.append(d)
-        highlights.append([keep.index(k) for k in sorted(unstable) if k in keep])
+        marked = [keep.index(k) for k in sorted(unstable) if k in keep]
+        # RDKit cannot draw some broken geometries (highlighting a zero-length bond): drop what fails
+        marked = marked if _drawable(Draw, d, marked, size) else []
+        drawable = bool(marked) or _drawable(Draw, d, [], size)
+        mols.append(d if drawable else Chem.Mol())
+        highlights.append(marked)
         legends.append(f"#{mol.GetIntProp('stomax_index')} "
                        f"{'stable' if mol.GetIntProp('stomax_stable') else 'unstable'}, "
-                       f"{'valid' if mol.GetIntProp('stomax_valid') else 'invalid'}")
+                       f"{'valid' if mol.GetIntProp('stomax_valid') else 'invalid'}"
+                       + ("" if drawable else " (RDKit cannot draw it)"))
     if not mols:
         return 0
     img = Draw.MolsToGridImage(mols, molsPerRow=min(per_row, len(mols)), subImgSize=(size, size),

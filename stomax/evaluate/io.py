@@ -13,11 +13,11 @@ from __future__ import annotations
 import os
 import pathlib
 import stat
-import zipfile
 import zlib
 
 import numpy as np
 
+from .._io import NPZ_READ_ERRORS as _NPZ_READ_ERRORS
 from ..errors import InputFileError
 from . import tables
 from .core import evaluate, _norm_dataset, _to_numpy, coerce_inputs
@@ -27,10 +27,6 @@ _Z_TO_SYMBOL = {z: s for s, z in tables.ATOMIC_NUMBER.items() if s.isalpha()}
 
 class MoleculeFileError(InputFileError):
     """A molecule file that cannot be read as it is (malformed, empty, not a regular file...)."""
-
-
-#: what a broken member of a (compressed) .npz raises while it is read
-_NPZ_READ_ERRORS = (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError, KeyError)
 
 
 def _symbol_index(sym: str, decoder) -> int:
@@ -242,11 +238,12 @@ def check_input_file(path) -> None:
         raise MoleculeFileError(f"{path}: not readable (permission denied); fix its permissions")
 
 
-def write_npz(path, positions, atom_types, node_mask, charges=None) -> None:
+def write_npz(path, positions, atom_types, node_mask, charges=None, per_molecule=None) -> None:
     """Write a molecule arrays file (validated first).
 
     atom_types may be (M,N) indices or an (M,N,K) one-hot (stored as
-    ``one_hot``)."""
+    ``one_hot``); ``per_molecule``: more (M,) arrays by name (a conditional
+    model's targets, ``target_<property>``)."""
     P = np.asarray(_to_numpy(positions))
     A = np.asarray(_to_numpy(atom_types))
     mask = np.asarray(_to_numpy(node_mask))
@@ -273,6 +270,11 @@ def write_npz(path, positions, atom_types, node_mask, charges=None) -> None:
         if C.shape != P.shape[:2]:
             raise ValueError(f"charges shape {C.shape} does not match positions {P.shape}")
         out["charges"] = C
+    for key, v in (per_molecule or {}).items():
+        v = np.asarray(_to_numpy(v))
+        if v.shape != P.shape[:1] or key in out:
+            raise ValueError(f"per-molecule array {key!r} must be ({P.shape[0]},), got {v.shape}")
+        out[key] = v
     path = os.fspath(path)
     if not path.endswith(".npz"):
         path += ".npz"
@@ -334,6 +336,9 @@ def concat_arrays(parts) -> dict:
             pad = [(0, 0), (0, N - a.shape[1])] + [(0, 0)] * (a.ndim - 2)
             arrs.append(np.pad(a, pad, constant_values=fill) if N != a.shape[1] else a)
         out[key] = np.concatenate(arrs, axis=0)
+    for key in parts[0]:  # per-molecule values (targets of a conditional model) kept by every part
+        if str(key).startswith("target_") and all(key in p for p in parts):
+            out[key] = np.concatenate([np.asarray(p[key]) for p in parts])
     return out
 
 
