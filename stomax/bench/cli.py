@@ -18,7 +18,7 @@ Examples:
   stomax bench                                   # embedded model: default vs stomax vs ddim,
                                                  # native 1000 steps (the paper's setting)
   stomax bench --steps 50 --n-samples 100        # the few-step contrast
-  stomax bench --samplers default,stomax,dpmpp_2m,dpmpp_2m_sde,sa_solver,heun \
+  stomax bench --samplers default,stomax,dpmpp_2m,dpmpp_2m_sde,sa_solver,heun \\
                --nfe 10,20,50,100,200 --out nfe     # quality vs network calls -> nfe/nfe.png
   stomax bench --samplers interp --param p_prime=0,0.25,0.5,0.75,1 \\
                --param p_double_prime=0,0.25,0.5,0.75 --out sweep   # Fig. 1 -> sweep/interp.png
