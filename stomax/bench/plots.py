@@ -150,7 +150,8 @@ def draw_nfe(rows: Sequence[dict], out_dir: Path, title: str = "") -> list[str]:
             ax.set_title(name, fontsize=10)
             ax.grid(alpha=0.3)
         axs[0][0].set_ylabel("%")
-        axs[0][-1].legend(loc="best", fontsize=7)
+        handles, names = axs[0][0].get_legend_handles_labels()  # one legend, right of the panels
+        fig.legend(handles, names, loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=8)
         first = next(iter(lines.values()))[0]
         sha = (first.get("model_info") or {}).get("checkpoint_sha256")
         who = model + (f" (checkpoint {str(sha)[:12]})" if sha else "")
@@ -159,7 +160,7 @@ def draw_nfe(rows: Sequence[dict], out_dir: Path, title: str = "") -> list[str]:
         fig.tight_layout()
         name = "nfe" + (f"_{_slug(model)}" if len(models) > 1 else "") + ".png"
         with atomic_path(Path(out_dir) / name, suffix=".png") as tmp:
-            fig.savefig(tmp, dpi=120, format="png")
+            fig.savefig(tmp, dpi=120, format="png", bbox_inches="tight")
         plt.close(fig)
         written.append(name)
     return written
