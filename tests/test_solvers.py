@@ -209,3 +209,92 @@ def test_spacings_on_the_lattice():
 def test_spacing_is_checked():
     with pytest.raises(stomax.errors.SamplerValueError, match="spacing"):
         spaced_lattice_grid(100, 10, "cosine", None)
+
+
+# --------------------------------------------------------------- on the real upstreams
+
+def _loaded(flavour, tmp_path, **overrides):
+    from conftest import upstream_repo
+    from stomax import demo
+    from stomax.plugins import get_adapter
+
+    repo = upstream_repo("unigem" if flavour == "unigem_bfn" else flavour)
+    adapter = get_adapter("unigem" if flavour == "unigem_bfn" else flavour)
+    if flavour == "geobfn":
+        exp = demo.write_geobfn_demo(repo, tmp_path / "g", hidden_nf=16)["out"]
+        return adapter, adapter.load_model(exp, checkout=repo)
+    name = "unigem" if flavour == "unigem_bfn" else flavour
+    extra = dict(bfn_schedule=1, atom_type_pred=1, property_pred=1) if flavour == "unigem_bfn" else {}
+    args = demo.tiny_args(name, timesteps=40, nf=16, **extra, **overrides)
+    d = demo.save_model_dir(demo.build_model(repo, args, flavour=name)[0], args, tmp_path / name)
+    return adapter, adapter.load_model(d, checkout=repo)
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("flavour", ["edm", "unigem", "unigem_bfn", "geobfn"])
+def test_solvers_on_every_upstream(flavour, tmp_path, one_torch_thread):
+    """Through each adapter's sample_molecules (the patched per-step method for EDM / UniGEM,
+    stomax's loop for the BFNs): every solver samples finite molecules with the NFE it reports;
+    sa_solver(order=1, tau=0) is ddim there too, and logsnr spacing runs."""
+    import numpy as np
+
+    adapter, model = _loaded(flavour, tmp_path)
+    n = 8
+    outs = {}
+    for name, kw in [("ddim", {}), ("sa_solver", {"order": 1, "tau": 0.0}), ("dpmpp_2m", {}),
+                     ("dpmpp_2m_sde", {}), ("sa_solver", {}), ("heun", {})]:
+        s = smp(name, **kw)
+        out = adapter.sample_molecules(model, 3, s, n_steps=n, seed=0, batch_size=3)
+        assert np.isfinite(out["positions"]).all(), s.label()
+        expect = nfe_of(s, n, adapter.final_calls)
+        if flavour in ("geobfn", "unigem_bfn") and name == "heun":
+            expect -= 1  # the first step out of the BFN prior is the native first-order one
+        assert out["nfe"] == expect, (s.label(), out["nfe"])
+        outs[s.label()] = out["positions"]
+    assert np.abs(outs["ddim"] - outs["sa_solver(order=1,tau=0.0)"]).max() < 1e-4
+    assert np.abs(outs["ddim"] - outs["dpmpp_2m"]).max() > 0  # second order from step 2 on
+    spaced = adapter.sample_molecules(model, 3, smp("dpmpp_2m"), n_steps=n, seed=0, batch_size=3, spacing="logsnr")
+    assert np.isfinite(spaced["positions"]).all() and spaced["nfe"] == n + adapter.final_calls
+    assert np.abs(spaced["positions"] - outs["dpmpp_2m"]).max() > 0
+
+
+@pytest.mark.integration
+def test_solver_through_the_patched_edm_sample_equals_the_loop(tmp_path, one_torch_thread):
+    """dpmpp_2m in EDM's own sample() (patched per-step method, history kept per upstream call)
+    equals dpmpp_2m in stomax's loop over EDM's hooks (same start, same grid)."""
+    from stomax.noise import GlobalNoise
+
+    adapter, loaded = _loaded("edm", tmp_path)
+    m = loaded.module
+    B, N = 2, 5
+    node_mask = torch.ones(B, N, 1)
+    edge_mask = (torch.ones(B, N, N) - torch.eye(N)).reshape(-1, 1)
+    torch.manual_seed(3)
+    z = m.sample_combined_position_feature_noise(B, N, node_mask)
+    torch.manual_seed(0)
+    grid = [p / m.T for p in range(m.T, -1, -4)]
+    chain = loop.Chain(m, smp("dpmpp_2m"), noise=lambda like: GlobalNoise()(like, node_mask, 3),
+                       context={"node_mask": node_mask, "edge_mask": edge_mask, "context": None},
+                       project=loop.masked_projection(node_mask, 3))
+    with torch.no_grad():
+        via_loop = loop.sample(chain, z.clone(), grid)
+    def upstream_loop():  # EDM's own iteration over t, calling the (patched) per-step method
+        zs = z.clone()
+        for s in reversed(range(0, m.T)):
+            s_a = torch.full((B, 1), s) / m.T
+            zs = m.sample_p_zs_given_zt(s_a, s_a + 1 / m.T, zs, node_mask, edge_mask, None)
+        return zs
+
+    torch.manual_seed(0)
+    with torch.no_grad(), stomax.use(m, "dpmpp_2m", options={"n_steps": m.T // 4}):
+        zs = upstream_loop()
+    # outside upstream's sample() the steps are separate single steps (first order): not equal
+    assert (zs - via_loop).abs().max() > 1e-5
+    # inside it (one chain), the history makes them equal
+    from stomax_adapters.edm import ADAPTER
+
+    torch.manual_seed(0)
+    with torch.no_grad(), stomax.use(m, "dpmpp_2m", options={"n_steps": m.T // 4}) as ap:
+        with ADAPTER._running(m, ap):  # what the patched sample() wraps around upstream's loop
+            zs = upstream_loop()
+    assert (zs - via_loop).abs().max() < 1e-5
