@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-from .errors import AdapterError, PatchError
+from .errors import AdapterError, NotSupportedError, PatchError
 
 _RUNTIME_LOCK = threading.RLock()
 _RUNTIMES: dict[str, list] = {}  # adapter name -> [depth, the entered runtime's exit stack]
@@ -80,11 +80,11 @@ class Adapter:
     # ---------------------------------------------------------------- the model hooks
     def predict_eps(self, model, x_t, t, context):
         """``eps_hat`` (tensor like ``x_t``) or a :class:`stomax.loop.Prediction` (x0 models)."""
-        raise NotImplementedError(f"adapter {self.name!r} does not implement predict_eps")
+        raise NotSupportedError(f"adapter {self.name!r} does not implement predict_eps")
 
     def schedule(self, model, t):
         """``(mu_t, sigma_t)`` of ``model``'s noise schedule at model time ``t``."""
-        raise NotImplementedError(f"adapter {self.name!r} does not implement schedule")
+        raise NotSupportedError(f"adapter {self.name!r} does not implement schedule")
 
     def check_options(self, options: dict) -> dict:
         """Refuse unknown adapter options (one clear error naming them); returns ``options``."""
@@ -102,7 +102,7 @@ class Adapter:
                    for c in cls.__mro__)
 
     def patch_points(self, target) -> list[PatchPoint]:  # pragma: no cover - abstract
-        raise NotImplementedError
+        raise NotSupportedError(f"adapter {self.name!r} does not list its patch points")
 
     def default_target(self):
         """What ``stomax.use("<name>", ...)`` patches: the upstream class, imported from
@@ -138,7 +138,7 @@ class Adapter:
     def load_model(self, model_path=None, checkout=None, device: str = "cpu") -> LoadedModel:
         """Load a trained model: ``model_path`` is the upstream output/model directory (or the
         embedded weights when None), ``checkout`` the upstream repository root."""
-        raise NotImplementedError(f"adapter {self.name!r} cannot load models for `stomax bench`")
+        raise NotSupportedError(f"adapter {self.name!r} cannot load models for `stomax bench`")
 
     def sample_molecules(self, model: LoadedModel, n_samples: int, sampler, *, n_steps: int | None = None,
                          seed: int = 0, first_index: int = 0, batch_size: int = 100,
@@ -150,7 +150,7 @@ class Adapter:
         (M, N, 3) float32 Angstrom, ``atom_types`` (M, N) int64 (indices into the dataset's atom
         decoder), ``node_mask`` (M, N) bool, optionally ``charges``.  ``progress(k)`` is called
         with the number of molecules finished, when given."""
-        raise NotImplementedError(f"adapter {self.name!r} cannot sample for `stomax bench`")
+        raise NotSupportedError(f"adapter {self.name!r} cannot sample for `stomax bench`")
 
     def describe_model(self, model: LoadedModel) -> dict:
         """What a benchmark manifest records about ``model``: e.g. ``checkpoint_sha256``,

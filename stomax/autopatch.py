@@ -67,7 +67,9 @@ def activate(module_globals: dict) -> None:
     _prepare(adapter)
     cls = module_globals.get(adapter.patch_class)
     if cls is None:
-        raise RuntimeError(f"stomax: {module_globals.get('__name__')} defines no {adapter.patch_class}")
+        from .errors import PatchError
+
+        raise PatchError(f"stomax: {module_globals.get('__name__')} defines no {adapter.patch_class}")
     from .patching import use
 
     _PROCESS.enter_context(use(cls, config["sampler"], **config.get("params", {}),

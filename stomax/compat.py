@@ -32,7 +32,7 @@ from typing import Callable, Iterable, Iterator
 
 import torch
 
-from stomax.errors import AdapterError, StomaxWarning
+from stomax.errors import AdapterError, MissingInputError, StomaxWarning
 
 #: top-level names an EDM-family checkout puts on ``sys.path``
 CHECKOUT_TOPLEVEL = ("equivariant_diffusion", "egnn", "qm9", "configs", "utils", "core")
@@ -67,7 +67,7 @@ def import_checkout(checkout, modules: Iterable[str]) -> list[types.ModuleType]:
     """
     root = Path(checkout).expanduser().resolve()
     if not root.is_dir():
-        raise FileNotFoundError(f"upstream checkout {root} does not exist")
+        raise MissingInputError(f"upstream checkout {root} does not exist")
     for name in list(sys.modules):
         top = name.split(".", 1)[0]
         if top in CHECKOUT_TOPLEVEL:

@@ -40,3 +40,17 @@ class OutputError(StomaxError, OSError):
 class InputFileError(StomaxError, ValueError):
     """An input file (molecules, reference SMILES, plugin) cannot be used as given; the message
     names the file and what is wrong with it."""
+
+
+class MissingInputError(InputFileError, FileNotFoundError):
+    """An input file or folder the user named does not exist."""
+
+
+class InputValueError(StomaxError, ValueError):
+    """A value passed to stomax (an array's shape or dtype, a dataset, protocol or split name,
+    an option) is not one it accepts; the message names the value and what is accepted."""
+
+
+class NotSupportedError(AdapterError, NotImplementedError):
+    """An adapter does not implement what was asked of it (loading for `stomax bench`,
+    sampling, a hook)."""

@@ -53,7 +53,8 @@ def test_sdf_round_trip_same_atoms_bonds_and_verdicts(tmp_path, arrays):
         assert mol.GetIntProp("stomax_stable") == int(rec.stable)
         assert mol.GetIntProp("stomax_valid") == int(rec.valid)
         assert mol.GetIntProp("stomax_n_stable_atoms") == rec.n_stable_atoms
-        assert mol.GetProp("stomax_smiles") == (rec.smiles or "")
+        smi = mol.GetProp("stomax_smiles")  # RDKit canonical, no explicit hydrogens
+        assert "[H]" not in smi and smi == (Chem.MolToSmiles(Chem.MolFromSmiles(rec.smiles)) if rec.smiles else "")
         assert mol.HasProp("stomax_reason") == bool(rec.reason)
         bad = mol.GetProp("stomax_unstable_atoms").split() if mol.HasProp("stomax_unstable_atoms") else []
         assert len(bad) == rec.n_atoms - rec.n_stable_atoms
@@ -129,3 +130,29 @@ def test_report_without_bonds_is_refused_clearly(arrays):
     rep = Report.from_dict(evaluate(P[:2], T[:2], M[:2]).to_dict(molecules=True))
     with pytest.raises(ValueError, match="evaluate the molecules again"):
         next(report_mols(rep, P[:2], T[:2], M[:2]))
+
+
+def test_png_of_undrawable_molecules_gives_empty_cells_with_reasons(tmp_path):
+    """Atoms on top of each other (what a diverged sampler gives) make RDKit's drawer raise
+    'Cannot normalize a zero length vector'; those molecules get an empty cell and the rest is drawn."""
+    import warnings
+
+    rng = np.random.default_rng(0)
+    P = rng.normal(size=(6, 9, 3)) * 1.5
+    P[:2] = 0.0  # every atom at the origin
+    T, M = rng.integers(0, 5, size=(6, 9)), np.ones((6, 9), bool)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rep = evaluate(P, T, M)
+    path = tmp_path / "grid.png"
+    assert write_png(path, rep, P, T, M) == 4
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["grid.png"]  # no temporary left behind
+
+
+def test_failed_sdf_write_leaves_no_temporary(tmp_path, arrays):
+    P, T, M = arrays
+    rep = evaluate(P, T, M)
+    with pytest.raises(Exception):
+        write_sdf(tmp_path / "m.sdf", rep, P[:3], T[:3], M[:3])  # fewer molecules than the report
+    assert list(tmp_path.iterdir()) == []

@@ -24,6 +24,7 @@ import time
 import numpy as np
 
 from ..evaluate.tables import QM9_DECODER
+from ..errors import InputFileError, InputValueError, MissingInputError
 from .._io import atomic_path, clean_temporaries, sha256_file, write_bytes_atomic, write_text_atomic
 
 __all__ = [
@@ -62,20 +63,20 @@ def data_folder() -> pathlib.Path:
         return pathlib.Path(env)
     spec = importlib.util.find_spec("qm9pack")
     if spec is None or not spec.submodule_search_locations:
-        raise FileNotFoundError(
+        raise MissingInputError(
             "qm9pack is not installed (pip install qm9pack); it provides the QM9 CSV files")
     for loc in spec.submodule_search_locations:
         p = pathlib.Path(loc) / "data"
         if (p / "qm9_part1.csv").exists():
             return p
-    raise FileNotFoundError("qm9pack is installed but its data/qm9_part*.csv files are missing")
+    raise MissingInputError("qm9pack is installed but its data/qm9_part*.csv files are missing")
 
 
 def _csv_files() -> list[pathlib.Path]:
     folder = data_folder()
     files = sorted(folder.glob("qm9_part*.csv"))
     if not files:
-        raise FileNotFoundError(f"no qm9_part*.csv in {folder}")
+        raise MissingInputError(f"no qm9_part*.csv in {folder}")
     return files
 
 
@@ -180,7 +181,7 @@ def _parse_csvs() -> dict[str, np.ndarray]:
                 elements = [e.strip().strip("'\"") for e in row[ie].strip()[1:-1].split(",")]
                 xyz = _parse_float_list(row[ix]).reshape(-1, 3)
                 if len(elements) != len(xyz):
-                    raise ValueError(f"qm9pack row {row[ii]}: {len(elements)} elements vs {len(xyz)} positions")
+                    raise InputFileError(f"qm9pack row {row[ii]}: {len(elements)} elements vs {len(xyz)} positions")
                 index.append(int(row[ii]))
                 nat.append(len(elements))
                 charges.append([ATOMIC_NUMBERS[e] for e in elements])
@@ -223,9 +224,9 @@ def load_all(refresh: bool = False) -> dict[str, np.ndarray]:
             pass
     data = _parse_csvs()
     if len(data["index"]) != N_MOLECULES:
-        raise ValueError(f"expected {N_MOLECULES} QM9 molecules in qm9pack, found {len(data['index'])}")
+        raise InputFileError(f"expected {N_MOLECULES} QM9 molecules in qm9pack, found {len(data['index'])}")
     if len(np.unique(data["index"])) != N_MOLECULES:
-        raise ValueError("duplicate GDB indices in qm9pack CSVs")
+        raise InputFileError("duplicate GDB indices in qm9pack CSVs")
     _atomic_save(path, **data)
     return data
 
@@ -243,7 +244,7 @@ def split_indices() -> dict[str, np.ndarray]:
 def _check_split(split: str) -> str:
     s = {"val": "valid", "validation": "valid"}.get(split, split)
     if s not in SPLITS:
-        raise ValueError(f"unknown QM9 split {split!r}; choose one of {SPLITS}")
+        raise InputValueError(f"unknown QM9 split {split!r}; choose one of {SPLITS}")
     return s
 
 

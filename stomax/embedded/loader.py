@@ -11,6 +11,7 @@ from torch import nn
 from .layout import ATOM_DECODER, QM9_N_NODES  # noqa: F401 - part of this module's public names
 from .model import EGNNDynamics, count_parameters
 from .schedule import Schedule
+from ..errors import InputValueError
 
 __all__ = ["EmbeddedModel", "load_embedded", "weights_path", "QM9_N_NODES", "ATOM_DECODER"]
 
@@ -72,7 +73,7 @@ def load_embedded(device: str = "cpu", path=None, autocast: str | None = None) -
     """The trained embedded default model from the packaged EMA weights (weights_only load).
     ``autocast="bf16"`` sets :attr:`EmbeddedModel.autocast_dtype` (bfloat16 network calls)."""
     if autocast not in (None, "fp32", "bf16"):
-        raise ValueError(f"autocast must be None, 'fp32' or 'bf16', got {autocast!r}")
+        raise InputValueError(f"autocast must be None, 'fp32' or 'bf16', got {autocast!r}")
     if path is None:
         wp = weights_path()
         jp = weights_path(suffix=".json")

@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ..errors import SamplerValueError
 __all__ = ["polynomial_alphas2", "Schedule"]
 
 
@@ -53,7 +54,7 @@ class Schedule:
         t = torch.as_tensor(t, dtype=torch.float64)
         k = torch.round(t * self.T)
         if torch.any((t * self.T - k).abs() > 1e-6):
-            raise ValueError("time off the 1/T lattice: the polynomial_2 table is defined only "
+            raise SamplerValueError("time off the 1/T lattice: the polynomial_2 table is defined only "
                              "at t = k/T (got %s)" % (t.flatten()[:4].tolist(),))
         return k.long()
 

@@ -40,6 +40,7 @@ import torch
 from .layout import ATOM_CHARGES, NORM_CHARGE, NORM_ONEHOT  # EDM normalize_factors [1, 4, 10]
 from .model import EGNNDynamics, count_parameters, remove_mean
 from .schedule import Schedule
+from ..errors import InputValueError
 
 NUM_CLASSES = 5          # H C N O F
 CHARGES = np.array(ATOM_CHARGES)
@@ -187,7 +188,7 @@ def diffusion_loss(model, sched, x, h, gen, low_t=None, energy_weight=0.0, energ
     snr = torch.from_numpy(sched.alphas2 / (1.0 - sched.alphas2))[t].float().to(dev)   # (B,)
     if energy_weight:
         if energy_mode not in ENERGY_MODES:
-            raise ValueError(f"energy_mode must be one of {ENERGY_MODES}, got {energy_mode!r}")
+            raise InputValueError(f"energy_mode must be one of {ENERGY_MODES}, got {energy_mode!r}")
         # x0_hat = (z_t - sigma eps_hat) / mu = x + (sigma / mu)(eps - eps_hat), without the
         # cancellation of the first form at high noise
         x_hat = x + (sigma / mu) * (ex - px.float())

@@ -8,6 +8,18 @@ import warnings
 import click
 
 
+def _reference(reference, load_reference):
+    """--reference: 'qm9' is the QM9 training SMILES (fetched here, by the caller: the evaluator
+    does not reach into the data), anything else a SMILES file."""
+    if not reference:
+        return None
+    if str(reference).lower() in ("qm9", "qm9-train", "qm9_train"):
+        from stomax.data.qm9 import train_smiles
+
+        return set(train_smiles())
+    return load_reference(reference)
+
+
 @click.command("eval")
 @click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False))
 @click.option("--dataset", type=click.Choice(["qm9", "geom"]), default="qm9", show_default=True,
@@ -49,7 +61,7 @@ def eval_command(files, dataset, protocol, reference, as_json, per_molecule, sdf
         for path, opt in ((per_molecule, "--molecules"), (sdf_out, "--sdf"), (png_out, "--png")):
             if path:
                 require_writable_folder(path, opt)
-        ref = load_reference(reference) if reference else None
+        ref = _reference(reference, load_reference)
         parsed = [(f, read_molecules(f, dataset=dataset)) for f in files]
         for w in _same_content_warnings(files):
             click.echo(f"warning: {w}", err=True)

@@ -9,6 +9,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from ..errors import InputValueError
 from . import tables
 from . import _rdkit
 from .bonds import BondModel, perceive_group, atom_stable, PAIR_BUDGET, single_torch_thread
@@ -84,7 +85,7 @@ class Report:
     def from_dict(cls, d: dict) -> "Report":
         """Inverse of ``to_dict(molecules=True)`` (e.g. shards saved as JSON)."""
         if "molecules" not in d:
-            raise ValueError("this report was saved without per-molecule records; "
+            raise InputValueError("this report was saved without per-molecule records; "
                              "save shards with to_json(molecules=True) to merge them")
         mols = [MoleculeRecord(**m) for m in d["molecules"]]
         metrics = {k: v for k, v in d.items() if k != "molecules"}
@@ -138,14 +139,14 @@ def _to_numpy(a):
 def _norm_dataset(dataset: str) -> str:
     key = str(dataset).lower()
     if key not in _DATASET_ALIASES:
-        raise ValueError(f"unknown dataset {dataset!r}; choose one of {DATASETS}")
+        raise InputValueError(f"unknown dataset {dataset!r}; choose one of {DATASETS}")
     return _DATASET_ALIASES[key]
 
 
 def _norm_protocol(protocol: str) -> str:
     p = str(protocol).lower()
     if p not in PROTOCOLS:
-        raise ValueError(f"unknown protocol {protocol!r}; choose one of {PROTOCOLS}")
+        raise InputValueError(f"unknown protocol {protocol!r}; choose one of {PROTOCOLS}")
     return p
 
 
@@ -154,12 +155,12 @@ def coerce_inputs(positions, atom_types, node_mask, decoder):
     P = _to_numpy(positions)
     T = _to_numpy(atom_types)
     if P is None or T is None:
-        raise ValueError("positions and atom_types are required")
+        raise InputValueError("positions and atom_types are required")
     P = np.asarray(P)
     if P.dtype == object:
-        raise ValueError("positions must be a numeric array (pad variable-size molecules and pass node_mask)")
+        raise InputValueError("positions must be a numeric array (pad variable-size molecules and pass node_mask)")
     if P.dtype.kind not in "fiu":
-        raise ValueError(f"positions must be real numbers (float), got dtype {P.dtype}"
+        raise InputValueError(f"positions must be real numbers (float), got dtype {P.dtype}"
                          + (" (complex: the imaginary part would be dropped)" if P.dtype.kind == "c" else ""))
     if P.ndim == 2:  # one molecule
         P = P[None]
@@ -167,26 +168,26 @@ def coerce_inputs(positions, atom_types, node_mask, decoder):
         if node_mask is not None:
             node_mask = _to_numpy(node_mask)[None]
     if P.ndim != 3 or P.shape[-1] != 3:
-        raise ValueError(f"positions must have shape (M, N, 3), got {P.shape}")
+        raise InputValueError(f"positions must have shape (M, N, 3), got {P.shape}")
     if P.dtype != np.float32 and P.dtype != np.float64:
         P = P.astype(np.float32 if P.dtype == np.float16 else np.float64)
     M, N = P.shape[:2]
     T = np.asarray(T)
     if T.dtype.kind not in "fiub" or (T.dtype.kind == "b" and T.ndim != 3):
-        raise ValueError(f"atom_types must be integer indices into the atom decoder ({'/'.join(decoder)}) "
+        raise InputValueError(f"atom_types must be integer indices into the atom decoder ({'/'.join(decoder)}) "
                          f"or a one-hot (M, N, K), got a {T.dtype} array of shape {T.shape}")
     if T.ndim == 3:  # one-hot (M, N, K): EDM takes the argmax
         if T.shape[:2] != (M, N):
-            raise ValueError(f"one_hot shape {T.shape} does not match positions {P.shape}")
+            raise InputValueError(f"one_hot shape {T.shape} does not match positions {P.shape}")
         if T.shape[2] != len(decoder):
-            raise ValueError(f"one_hot has {T.shape[2]} classes but the atom decoder has {len(decoder)} ({', '.join(decoder)})")
+            raise InputValueError(f"one_hot has {T.shape[2]} classes but the atom decoder has {len(decoder)} ({', '.join(decoder)})")
         T = T.argmax(axis=2) if T.shape[2] else np.zeros((M, N), dtype=np.int64)
     if T.shape != (M, N):
-        raise ValueError(f"atom_types shape {T.shape} does not match positions {P.shape}")
+        raise InputValueError(f"atom_types shape {T.shape} does not match positions {P.shape}")
     if not np.issubdtype(T.dtype, np.integer):
         Tf = T.astype(np.float64)
         if not np.all(np.isfinite(Tf) & (Tf == np.round(Tf))):
-            raise ValueError("atom_types must be integer indices into the atom decoder (or a one-hot array)")
+            raise InputValueError("atom_types must be integer indices into the atom decoder (or a one-hot array)")
         T = Tf.astype(np.int64)
     T = T.astype(np.int64)
     if node_mask is None:
@@ -196,10 +197,10 @@ def coerce_inputs(positions, atom_types, node_mask, decoder):
         if mask.ndim == 3 and mask.shape[2] == 1:  # EDM's (M, N, 1)
             mask = mask[..., 0]
         if mask.shape != (M, N):
-            raise ValueError(f"node_mask shape {mask.shape} does not match positions {P.shape}")
+            raise InputValueError(f"node_mask shape {mask.shape} does not match positions {P.shape}")
         if mask.dtype != bool:
             if mask.dtype.kind not in "fiu" or not np.isin(mask, (0, 1)).all():
-                raise ValueError(f"node_mask must be bool (or 0/1), got a {mask.dtype} array with other values")
+                raise InputValueError(f"node_mask must be bool (or 0/1), got a {mask.dtype} array with other values")
         mask = mask.astype(bool)
     return P, T, mask
 
@@ -266,25 +267,22 @@ def _reference_file(p: pathlib.Path) -> list:
 
 
 def load_reference(reference) -> set | None:
-    """Novelty reference: None, a collection of SMILES, ``"qm9"`` (the training SMILES), or a
-    file: ``.txt`` (one SMILES per line, first field), ``.json`` list, or ``.pickle`` list such
-    as EDM's ``qm9_smiles.pickle`` (read with a restricted unpickler: plain data only)."""
+    """Novelty reference: None, a collection of SMILES, or a file: ``.txt`` (one SMILES per line,
+    first field), ``.json`` list, or ``.pickle`` list such as EDM's ``qm9_smiles.pickle`` (read
+    with a restricted unpickler: plain data only).  The QM9 training SMILES are the caller's to
+    fetch (``stomax.data.qm9.train_smiles()``): the evaluator does not reach into the data."""
     if reference is None:
         return None
     if isinstance(reference, (set, frozenset)):
         return set(reference)
     if isinstance(reference, (str, os.PathLike)):
         s = str(reference)
-        if s.lower() in ("qm9", "qm9-train", "qm9_train"):
-            from stomax.data.qm9 import train_smiles
-
-            return set(train_smiles())
         p = pathlib.Path(s)
-        if not p.exists():
-            raise FileNotFoundError(f"--reference {s}: no such file (give 'qm9' or a SMILES file)")
-        if not p.is_file():
-            from ..errors import InputFileError
+        from ..errors import InputFileError, MissingInputError
 
+        if not p.exists():
+            raise MissingInputError(f"--reference {s}: no such file (give 'qm9' or a SMILES file)")
+        if not p.is_file():
             raise InputFileError(f"--reference {s}: not a regular file; name a .txt, .json or .pickle file")
         return set(_reference_file(p))
     return set(reference)
@@ -324,11 +322,11 @@ def merge_reports(reports: Iterable[Report], reference_smiles=None) -> Report:
     uniqueness (and novelty) are over the merged set, never per shard."""
     reports = list(reports)
     if not reports:
-        raise ValueError("merge_reports needs at least one report")
+        raise InputValueError("merge_reports needs at least one report")
     ds = {r.dataset for r in reports}
     pr = {r.protocol for r in reports}
     if len(ds) != 1 or len(pr) != 1:
-        raise ValueError(f"cannot merge reports of different datasets/protocols: {ds} {pr}")
+        raise InputValueError(f"cannot merge reports of different datasets/protocols: {ds} {pr}")
     mols = [m for r in reports for m in r.molecules]
     ref = load_reference(reference_smiles)
     rep = Report({}, mols, ds.pop(), pr.pop(), [w for r in reports for w in r.warnings])
@@ -416,7 +414,7 @@ def evaluate(positions, atom_types, node_mask=None, *, dataset: str = "qm9", pro
         if FC.ndim == 2 and P.shape[0] == 1 and FC.shape[0] != 1 and FC.shape[0] == P.shape[1]:
             FC = FC.reshape(1, -1)
         if FC.shape != T.shape:
-            raise ValueError(f"formal_charges shape {FC.shape} does not match atom_types {T.shape}")
+            raise InputValueError(f"formal_charges shape {FC.shape} does not match atom_types {T.shape}")
         FC = FC.astype(np.int64)
     ref = load_reference(reference_smiles)
     n_jobs = _default_jobs() if n_jobs is None else max(1, int(n_jobs))

@@ -6,7 +6,8 @@ built the RDKit molecule from (EDM's distance bonds; under ``--dataset geom --pr
 these are single bonds, as EDM gives RDKit) and, as SDF properties:
 
 * ``stomax_index`` (0-based molecule index), ``stomax_stable``, ``stomax_valid`` (1/0),
-  ``stomax_n_stable_atoms``, ``stomax_n_atoms``, ``stomax_smiles`` (empty when invalid),
+  ``stomax_n_stable_atoms``, ``stomax_n_atoms``, ``stomax_smiles`` (RDKit's canonical SMILES
+  without explicit hydrogens; empty when invalid),
 * ``stomax_reason``: why the molecule is invalid (absent when valid), ``stomax_unstable_atoms``:
   the unstable atoms as ``index:element`` (0-based atom indices; absent when stable),
 * ``stomax_dataset``, ``stomax_protocol``.
@@ -27,6 +28,8 @@ from typing import Iterator
 
 import numpy as np
 
+from .._io import atomic_path
+from ..errors import InputValueError
 from . import tables
 from .core import Report, _compact, _norm_dataset, coerce_inputs, _to_numpy
 from .revisited import mark_aromatic, ring_aromatic
@@ -61,12 +64,12 @@ def report_mols(report: Report, positions, atom_types, node_mask=None, formal_ch
     from rdkit.Geometry import Point3D
 
     if report.bonds is None or report.atom_stable is None:
-        raise ValueError("this report carries no bonds (it was rebuilt from JSON or merged); "
+        raise InputValueError("this report carries no bonds (it was rebuilt from JSON or merged); "
                          "evaluate the molecules again to export them")
     decoder = tables.DECODERS[_norm_dataset(report.dataset)]
     P, T, mask = coerce_inputs(positions, atom_types, node_mask, decoder)
     if len(P) != len(report.molecules):
-        raise ValueError(f"{len(P)} molecules given but the report scored {len(report.molecules)}")
+        raise InputValueError(f"{len(P)} molecules given but the report scored {len(report.molecules)}")
     FC = None if formal_charges is None else np.asarray(_to_numpy(formal_charges)).astype(np.int64)
     Pc, Tc, FCc = _compact(P, T, mask, FC)
     bonds = report.bonds
@@ -101,7 +104,7 @@ def report_mols(report: Report, positions, atom_types, node_mask=None, formal_ch
         out.SetIntProp("stomax_valid", int(bool(rec.valid)))
         out.SetIntProp("stomax_n_stable_atoms", int(rec.n_stable_atoms))
         out.SetIntProp("stomax_n_atoms", int(n))
-        out.SetProp("stomax_smiles", rec.smiles or "")
+        out.SetProp("stomax_smiles", _plain_smiles(Chem, rec.smiles))
         if rec.reason:
             out.SetProp("stomax_reason", rec.reason)
         bad = [k for k in range(n) if not report.atom_stable[m, k]]
@@ -113,24 +116,30 @@ def report_mols(report: Report, positions, atom_types, node_mask=None, formal_ch
         yield out
 
 
+def _plain_smiles(Chem, smiles: str | None) -> str:
+    """RDKit's canonical SMILES without explicit hydrogens (the evaluator's SMILES keep EDM's
+    form, ``[H]`` atoms included, for novelty against EDM's training list)."""
+    if not smiles:
+        return ""
+    mol = Chem.MolFromSmiles(smiles)  # sanitises and removes the explicit hydrogens
+    return Chem.MolToSmiles(mol) if mol is not None else smiles
+
+
 def write_sdf(path, report: Report, positions, atom_types, node_mask=None, formal_charges=None) -> int:
     """Write every molecule of ``report`` (see the module docstring); returns the count."""
     Chem = _rdkit()
-    path = os.fspath(path)
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp"
-    w = Chem.SDWriter(tmp)
-    w.SetKekulize(False)
-    w.SetForceV3000(False)
     count = 0
-    try:
-        for mol in report_mols(report, positions, atom_types, node_mask, formal_charges,
-                           aromatic_bond_type=report.protocol == "revisited"):
-            w.write(mol)
-            count += 1
-    finally:
-        w.close()
-    os.replace(tmp, path)
+    with atomic_path(path, suffix=".sdf") as tmp:
+        w = Chem.SDWriter(os.fspath(tmp))
+        w.SetKekulize(False)
+        w.SetForceV3000(False)
+        try:
+            for mol in report_mols(report, positions, atom_types, node_mask, formal_charges,
+                                   aromatic_bond_type=report.protocol == "revisited"):
+                w.write(mol)
+                count += 1
+        finally:
+            w.close()
     return count
 
 
@@ -159,25 +168,32 @@ def _depiction(Chem, mol):
 
 def write_png(path, report: Report, positions, atom_types, node_mask=None, formal_charges=None, *,
               n: int = PNG_MOLECULES, per_row: int = PNG_PER_ROW, size: int = 260) -> int:
-    """Draw the first ``n`` molecules as a grid; returns how many were drawn."""
+    """Draw the first ``n`` molecules as a grid; returns how many were drawn.  A molecule RDKit
+    cannot lay out or draw gets an empty cell whose legend gives the reason."""
     Chem = _rdkit()
     from rdkit.Chem import Draw
 
     mols, legends, highlights = [], [], []
     for mol in report_mols(report, positions, atom_types, node_mask, formal_charges, limit=n):
-        d, keep, unstable = _depiction(Chem, mol)
+        label = f"#{mol.GetIntProp('stomax_index')} "
+        try:  # a molecule RDKit cannot lay out or draw (e.g. atoms on top of each other)
+            d, keep, unstable = _depiction(Chem, mol)
+            marked = [keep.index(k) for k in sorted(unstable) if k in keep]
+            Draw.MolsToGridImage([d], molsPerRow=1, subImgSize=(size, size), highlightAtomLists=[marked])
+        except Exception as exc:  # noqa: BLE001 - RDKit raises bare RuntimeErrors; the cell says why
+            mols.append(Chem.Mol())
+            highlights.append([])
+            legends.append(label + f"not drawn: {str(exc)[:60]}")
+            continue
         mols.append(d)
-        highlights.append([keep.index(k) for k in sorted(unstable) if k in keep])
-        legends.append(f"#{mol.GetIntProp('stomax_index')} "
-                       f"{'stable' if mol.GetIntProp('stomax_stable') else 'unstable'}, "
+        highlights.append(marked)
+        legends.append(label + f"{'stable' if mol.GetIntProp('stomax_stable') else 'unstable'}, "
                        f"{'valid' if mol.GetIntProp('stomax_valid') else 'invalid'}")
     if not mols:
         return 0
+    drawn = sum(m.GetNumAtoms() > 0 for m in mols)
     img = Draw.MolsToGridImage(mols, molsPerRow=min(per_row, len(mols)), subImgSize=(size, size),
                                legends=legends, highlightAtomLists=highlights, returnPNG=False)
-    path = os.fspath(path)
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp.png"
-    img.save(tmp)
-    os.replace(tmp, path)
-    return len(mols)
+    with atomic_path(path, suffix=".png") as tmp:
+        img.save(tmp, format="PNG")
+    return drawn

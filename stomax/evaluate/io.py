@@ -18,7 +18,7 @@ import zlib
 
 import numpy as np
 
-from ..errors import InputFileError
+from ..errors import InputFileError, InputValueError, MissingInputError
 from . import tables
 from .core import evaluate, _norm_dataset, _to_numpy, coerce_inputs
 
@@ -231,7 +231,7 @@ def check_input_file(path) -> None:
     try:
         st = os.stat(path)
     except FileNotFoundError:
-        raise FileNotFoundError(f"molecule file not found: {path}") from None
+        raise MissingInputError(f"molecule file not found: {path}") from None
     except OSError as e:
         raise MoleculeFileError(f"{path}: cannot open it ({e.strerror or e})") from None
     if not stat.S_ISREG(st.st_mode):
@@ -253,25 +253,25 @@ def write_npz(path, positions, atom_types, node_mask, charges=None) -> None:
     if mask.ndim == 3 and mask.shape[-1] == 1:
         mask = mask[..., 0]
     if P.ndim != 3 or P.shape[-1] != 3:
-        raise ValueError(f"positions must be (M, N, 3), got {P.shape}")
+        raise InputValueError(f"positions must be (M, N, 3), got {P.shape}")
     if mask.shape != P.shape[:2]:
-        raise ValueError(f"node_mask shape {mask.shape} does not match positions {P.shape}")
+        raise InputValueError(f"node_mask shape {mask.shape} does not match positions {P.shape}")
     out = {"positions": P.astype(np.float32 if P.dtype == np.float32 else np.float64),
            "node_mask": mask.astype(bool)}
     if A.ndim == 3:
         if A.shape[:2] != P.shape[:2]:
-            raise ValueError(f"one_hot shape {A.shape} does not match positions {P.shape}")
+            raise InputValueError(f"one_hot shape {A.shape} does not match positions {P.shape}")
         out["one_hot"] = A
     else:
         if A.shape != P.shape[:2]:
-            raise ValueError(f"atom_types shape {A.shape} does not match positions {P.shape}")
+            raise InputValueError(f"atom_types shape {A.shape} does not match positions {P.shape}")
         out["atom_types"] = A.astype(np.int64)
     if charges is not None:
         C = np.asarray(_to_numpy(charges))
         if C.ndim == 3 and C.shape[-1] == 1:
             C = C[..., 0]
         if C.shape != P.shape[:2]:
-            raise ValueError(f"charges shape {C.shape} does not match positions {P.shape}")
+            raise InputValueError(f"charges shape {C.shape} does not match positions {P.shape}")
         out["charges"] = C
     path = os.fspath(path)
     if not path.endswith(".npz"):
