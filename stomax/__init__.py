@@ -37,8 +37,10 @@ def sampler(name: str = "stomax", /, **params) -> Sampler:
                                 "sample_molecules(..., rng=..., seed=...)")
     unknown = sorted(set(params) - set(spec.params)) if spec.params else []
     if unknown:
-        raise SamplerValueError(f"sampler {name!r} takes no parameter {', '.join(unknown)}; "
-                                f"its parameters are: {', '.join(spec.params)}")
+        from .params import did_you_mean
+
+        raise SamplerValueError(f"sampler {name!r} takes no parameter {', '.join(unknown)}"
+                                f"{did_you_mean(unknown, spec.params)}; its parameters are: {', '.join(spec.params)}")
     return spec.factory(**params)
 
 

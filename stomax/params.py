@@ -66,3 +66,12 @@ def split_sampler_params(sampler_name: str, params: dict, adapter=None) -> tuple
                                 f"{' with adapter ' + repr(adapter.name) if adapter else ''}; "
                                 f"known: {', '.join(known)}")
     return s_params, options
+
+
+def did_you_mean(names, accepted) -> str:
+    """`` (did you mean 'temperature'?)`` for misspelt parameter names, else ``""``."""
+    import difflib
+
+    accepted = list(accepted)
+    hits = [m[0] for n in names for m in [difflib.get_close_matches(n, accepted, n=1)] if m]
+    return f" (did you mean {', '.join(repr(h) for h in dict.fromkeys(hits))}?)" if hits else ""

@@ -80,3 +80,49 @@ def test_broken_plugin_does_not_break_the_rest(monkeypatch):
     finally:
         monkeypatch.delenv("STOMAX_PLUGINS")
         plugins.get_plugin_manager(reload=True)
+
+
+class PlainPlugin:
+    """A third-party sampler that declares no parameters (the DDIM rule under its own name)."""
+
+    def __init__(self):
+        self.built = 0
+
+    @hookimpl
+    def stomax_samplers(self):
+        return [SamplerSpec("plain", "DDIM under another name (test)", self.make)]
+
+    def make(self):
+        from stomax import family
+
+        self.built += 1
+        return Sampler("plain", family.gamma_ddim, mean="ddim", var="sde")
+
+
+def test_parameterless_plugin_sampler_benches_and_is_built_once_per_cell(tmp_path):
+    from stomax.bench.runner import run_bench
+
+    plugin = PlainPlugin()
+    plugins.register(plugin, name="plain-test")
+    try:
+        run_bench(model=["embedded"], samplers="plain", steps="3", n_samples=2, shard_size=1, data_row=False,
+                  out=str(tmp_path / "b"), progress=False, echo=lambda *_: None)
+        import json
+
+        rows = json.loads((tmp_path / "b" / "results.json").read_text())["rows"]
+        assert [(r["sampler"], r["n"]) for r in rows] == [("plain", 2)]
+        # once while planning the cell, once per shard in the worker that samples it
+        print("builds:", plugin.built)
+        assert plugin.built <= 1 + 2, plugin.built
+    finally:
+        plugins.unregister(plugin)
+
+
+def test_misspelt_parameter_names_the_accepted_ones_and_the_closest():
+    import pytest
+
+    with pytest.raises(stomax.SamplerValueError, match=r"did you mean 'temperature'\?.*temperature"):
+        stomax.sampler("stomax", temprature=0.8)
+    r = CliRunner().invoke(cli, ["bench", "--param", "temprature=0.8", "--no-data-row", "--n-samples", "1"])
+    assert r.exit_code != 0 and "Traceback" not in r.output
+    assert "did you mean 'temperature'?" in r.output and "they take: allow_biased, temperature, var" in r.output

@@ -10,6 +10,7 @@ several ``--param`` make a product.  A parameter applies only to the samplers th
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import re
@@ -17,7 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any, Iterable, Sequence
 
 from ..errors import SamplerValueError
-from ..params import parse_value
+from ..params import did_you_mean, parse_value
 
 #: groups of parameters that are alternative axes of one sampler (joined, not multiplied)
 EXCLUSIVE_AXES: tuple[tuple[str, ...], ...] = (("p_prime", "p_double_prime"),)
@@ -189,7 +190,7 @@ class Cell:
     def spec(self) -> dict:
         """What identifies the cell: the built sampler's own description (so ``p_prime=0`` and
         ``p_prime=0.0`` are one cell) and the step count."""
-        smp = self.build_sampler(None)
+        smp = self.build_sampler()
         if hasattr(smp, "config"):
             conf = {k: v for k, v in smp.config().items() if k not in ("seed", "rng")}
         else:  # a third-party sampler object without config()
@@ -202,21 +203,19 @@ class Cell:
         return config_hash(self.spec(), 12)
 
     def label(self) -> str:
-        smp = self.build_sampler(None)
+        smp = self.build_sampler()
         return smp.label() if hasattr(smp, "label") else self.sampler
 
-    def build_sampler(self, seed: int | None = None):
-        """The :class:`stomax.Sampler` of this cell, with per-molecule noise."""
+    @functools.cached_property
+    def _sampler(self):
         import stomax
-        from ..plugins import sampler_specs
 
-        spec = sampler_specs().get(self.sampler)
-        extra = {}
-        if spec is not None and (not spec.params or "rng" in spec.params):
-            extra["rng"] = "per_molecule"
-            if seed is not None:
-                extra["seed"] = int(seed)
-        return stomax.sampler(self.sampler, **self.params, **extra)
+        return stomax.sampler(self.sampler, **self.params)
+
+    def build_sampler(self):
+        """The cell's sampler, built once (the noise source is not the sampler's: the adapter's
+        ``sample_molecules`` gets ``seed=`` and draws per-molecule noise)."""
+        return self._sampler
 
 
 def _axes_for(name: str, spec_params: Iterable[str] | None,
@@ -257,8 +256,8 @@ def expand(samplers: Sequence[tuple[str, dict]], sweeps: Sequence[tuple[str, lis
         accepted = specs[name].params or {}
         bad = sorted(set(fixed) - set(accepted)) if accepted else []
         if bad:
-            raise BenchConfigError(f"sampler {name!r} takes no parameter {', '.join(bad)}; "
-                                   f"its parameters are: {', '.join(accepted)}")
+            raise BenchConfigError(f"sampler {name!r} takes no parameter {', '.join(bad)}"
+                                   f"{did_you_mean(bad, accepted)}; its parameters are: {', '.join(accepted)}")
         for combo in _axes_for(name, accepted, [(k, v) for k, v in sweeps if k not in fixed]):
             used.update(combo)
             params = {**fixed, **combo}
@@ -266,13 +265,15 @@ def expand(samplers: Sequence[tuple[str, dict]], sweeps: Sequence[tuple[str, lis
                 cells.append(Cell(name, canonical(params), k))
     unused = [k for k in keys if k not in used]
     if unused:
+        taken = sorted({p for n, _ in samplers for p in (specs[n].params or {})})
         raise BenchConfigError(f"--param {', '.join(unused)} is taken by none of the samplers "
-                               f"{', '.join(n for n, _ in samplers)}")
+                               f"{', '.join(n for n, _ in samplers)}{did_you_mean(unused, taken)}; "
+                               f"they take: {', '.join(taken) or 'no parameters'}")
     # validate (and de-duplicate) by building each sampler
     out, seen = [], set()
     for c in cells:
         try:
-            c.build_sampler(0)
+            c.build_sampler()
         except Exception as exc:  # noqa: BLE001 - re-raised with the cell named
             raise BenchConfigError(f"cell {c.sampler}{c.params or ''}: {exc}") from exc
         if c.key() not in seen:

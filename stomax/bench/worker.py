@@ -110,7 +110,7 @@ def sample_shard(adapter, model, task: dict, *, progress: Callable[[int], None] 
                 f"{expected.get(k)!r}: every worker must load the same checkpoint")
     c = task["cell"]
     cell = Cell(c["sampler"], c.get("params") or {}, c.get("steps"))
-    sampler = cell.build_sampler(ref.seed)
+    sampler = cell.build_sampler()
     started, t0 = utcnow(), time.perf_counter()
     out = adapter.sample_molecules(model, ref.count, sampler, n_steps=cell.steps, seed=ref.seed,
                                    first_index=ref.first_index, batch_size=int(task["batch_size"]),
