@@ -22,26 +22,9 @@ def sampler(name: str = "stomax", /, **params) -> Sampler:
     "unigem_accurate"), ``temperature=``.  The noise source is not the sampler's: pass
     ``rng=`` / ``seed=`` to :func:`use` or to an adapter's ``sample_molecules``.
     """
-    from .plugins import sampler_specs
+    from .plugins import make_sampler
 
-    if not isinstance(name, str):
-        raise UnknownSamplerError(f"a sampler name must be a string, got {type(name).__name__} {name!r}")
-    specs = sampler_specs()
-    if name not in specs:
-        raise UnknownSamplerError(f"unknown sampler {name!r}; known samplers: {', '.join(sorted(specs))}")
-    spec = specs[name]
-    moved = sorted({"rng", "seed"} & set(params))
-    if moved:
-        raise SamplerValueError(f"{', '.join(moved)} belong(s) to the noise source, not the sampler: pass "
-                                "them to stomax.use(model, sampler, rng=..., seed=...) or to "
-                                "sample_molecules(..., rng=..., seed=...)")
-    unknown = sorted(set(params) - set(spec.params)) if spec.params else []
-    if unknown:
-        from .params import did_you_mean
-
-        raise SamplerValueError(f"sampler {name!r} takes no parameter {', '.join(unknown)}"
-                                f"{did_you_mean(unknown, spec.params)}; its parameters are: {', '.join(spec.params)}")
-    return spec.factory(**params)
+    return make_sampler(name, **params)
 
 
 def use(target, sampler="stomax", /, **params):

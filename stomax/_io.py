@@ -165,6 +165,10 @@ def clean_temporaries(folder, recursive: bool = False, all_pids: bool = False) -
     return removed
 
 
+def sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
 def sha256_file(path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

@@ -14,7 +14,6 @@ a :class:`~stomax.errors.PatchError` raised before anything is written.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -26,7 +25,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from . import __version__
-from ._io import write_bytes_atomic
+from ._io import sha256_bytes, write_bytes_atomic
 from .errors import PatchError
 from .params import split_sampler_params
 from .plugins import get_adapter
@@ -39,10 +38,6 @@ END = "# <<< stomax patch <<<"
 HOOK_LINE = "import stomax.autopatch as _stomax_autopatch; _stomax_autopatch.activate(globals())"
 #: enters the adapter's runtime shims (CPU workarounds, stand-ins) before the module's imports
 PREPARE_LINE = "import stomax.autopatch as _stomax_autopatch; _stomax_autopatch.prepare(__file__)  # stomax patch"
-
-
-def _sha256(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
 
 
 _atomic_write = write_bytes_atomic
@@ -129,7 +124,7 @@ def patch(repo: str, path, sampler: str, params: dict[str, Any] | None = None) -
         raise PatchError(f"{target} already holds a stomax patch block but {root / STATE_DIR} is missing; "
                          f"restore the file with `git checkout -- {adapter.module_file}`")
     new = patched_source(original)
-    state = PatchState(root, config, adapter.module_file, _sha256(original), _sha256(new))
+    state = PatchState(root, config, adapter.module_file, sha256_bytes(original), sha256_bytes(new))
     state.backup.parent.mkdir(parents=True, exist_ok=True)
     _atomic_write(state.backup, original)
     _atomic_write(root / STATE_DIR / STATE_FILE, json.dumps({
@@ -152,7 +147,7 @@ def unpatch(path, force: bool = False) -> PatchState:
         raise PatchError(f"{root} is not patched by stomax (no {STATE_DIR}/{STATE_FILE}); nothing to undo")
     target = root / state.module_file
     current = target.read_bytes() if target.exists() else b""
-    if _sha256(current) != state.patched_sha256 and not force:
+    if sha256_bytes(current) != state.patched_sha256 and not force:
         raise PatchError(f"{target} changed since `stomax patch`; your edits would be lost. "
                          f"Re-run with --force to restore the original (the edited file is kept as "
                          f"{target.name}.stomax-edited), or restore it yourself from {state.backup}")
@@ -161,9 +156,9 @@ def unpatch(path, force: bool = False) -> PatchState:
                          f"{state.module_file}; restore it with `git -C {root} checkout -- {state.module_file}` "
                          f"and remove {root / STATE_DIR}")
     original = state.backup.read_bytes()
-    if _sha256(original) != state.original_sha256:
+    if sha256_bytes(original) != state.original_sha256:
         raise PatchError(f"the backup {state.backup} is damaged; restore {state.module_file} with git")
-    if _sha256(current) != state.patched_sha256 and current:
+    if sha256_bytes(current) != state.patched_sha256 and current:
         shutil.copy2(target, target.with_name(target.name + ".stomax-edited"))
     mode = target.stat().st_mode & 0o7777 if target.exists() else None
     _atomic_write(target, original, mode=mode)
@@ -178,7 +173,7 @@ def status(path) -> dict[str, Any]:
     if state is None:
         return {"path": str(root), "patched": False}
     target = root / state.module_file
-    intact = target.exists() and _sha256(target.read_bytes()) == state.patched_sha256
+    intact = target.exists() and sha256_bytes(target.read_bytes()) == state.patched_sha256
     return {"path": str(root), "patched": True, "repo": state.config["repo"],
             "sampler": state.config["label"], "params": state.config["params"],
             "options": state.config["options"], "module_file": state.module_file,

@@ -1,4 +1,5 @@
 """Exceptions and warnings stomax raises.  Each message names the bad value and the fix."""
+import difflib
 
 
 class StomaxError(Exception):
@@ -54,3 +55,10 @@ class InputValueError(StomaxError, ValueError):
 class NotSupportedError(AdapterError, NotImplementedError):
     """An adapter does not implement what was asked of it (loading for `stomax bench`,
     sampling, a hook)."""
+
+
+def did_you_mean(names, accepted) -> str:
+    """`` (did you mean 'temperature'?)`` for misspelt parameter names, else ``""``."""
+    accepted = list(accepted)
+    hits = [m[0] for n in names for m in [difflib.get_close_matches(n, accepted, n=1)] if m]
+    return f" (did you mean {', '.join(repr(h) for h in dict.fromkeys(hits))}?)" if hits else ""

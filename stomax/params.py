@@ -4,7 +4,7 @@ from __future__ import annotations
 import math
 from typing import Any, Iterable
 
-from .errors import SamplerValueError
+from .errors import SamplerValueError, did_you_mean
 
 
 def parse_value(text: str) -> Any:
@@ -63,15 +63,8 @@ def split_sampler_params(sampler_name: str, params: dict, adapter=None) -> tuple
     if unknown:
         known = sorted(sampler_keys) + sorted(option_keys)
         raise SamplerValueError(f"unknown parameter(s) {', '.join(unknown)} for sampler {sampler_name!r}"
-                                f"{' with adapter ' + repr(adapter.name) if adapter else ''}; "
+                                f"{' with adapter ' + repr(adapter.name) if adapter else ''}"
+                                f"{did_you_mean(unknown, known)}; "
                                 f"known: {', '.join(known)}")
     return s_params, options
 
-
-def did_you_mean(names, accepted) -> str:
-    """`` (did you mean 'temperature'?)`` for misspelt parameter names, else ``""``."""
-    import difflib
-
-    accepted = list(accepted)
-    hits = [m[0] for n in names for m in [difflib.get_close_matches(n, accepted, n=1)] if m]
-    return f" (did you mean {', '.join(repr(h) for h in dict.fromkeys(hits))}?)" if hits else ""

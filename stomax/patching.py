@@ -150,7 +150,7 @@ def active_patches() -> list[tuple[Any, str, list[ActivePatch]]]:
 
 
 def resolve_sampler(sampler, params: dict) -> Sampler:
-    from . import sampler as make
+    from .plugins import make_sampler as make
 
     if isinstance(sampler, Sampler):
         if params:

@@ -14,17 +14,17 @@
 from __future__ import annotations
 
 import threading
+from importlib import metadata
 from typing import TYPE_CHECKING, Any
 
 import pluggy
 
 from . import hookspecs
-from .errors import AdapterError, StomaxError, UnknownSamplerError
+from .errors import AdapterError, SamplerValueError, StomaxError, UnknownSamplerError, did_you_mean
 from .hookspecs import hookimpl
 
 if TYPE_CHECKING:  # pragma: no cover
     from .adapter import Adapter
-    from .samplers import SamplerSpec
 
 _LOCK = threading.RLock()
 _PM: pluggy.PluginManager | None = None
@@ -92,11 +92,13 @@ def register_object(pm: pluggy.PluginManager, obj: Any, name: str) -> None:
                            f"stomax_adapters") from None
 
 
+#: pyproject.toml's ``[project.entry-points."stomax.samplers"] samplers = "stomax.samplers"``
+_BUILTIN_SAMPLERS = metadata.EntryPoint("samplers", "stomax.samplers", hookspecs.SAMPLER_GROUP)
+
+
 def _load_group(pm: pluggy.PluginManager, group: str) -> None:
     """One entry-point group, one plugin at a time: a plugin that fails to import is recorded
     in :data:`load_errors` instead of breaking the others."""
-    from importlib import metadata
-
     for ep in metadata.entry_points(group=group):
         if pm.get_plugin(ep.name) is not None or pm.is_blocked(ep.name):
             continue
@@ -131,9 +133,10 @@ def get_plugin_manager(*groups: str, reload: bool = False) -> pluggy.PluginManag
             _LOADED.add(group)
             _load_group(pm, group)
             if group == hookspecs.SAMPLER_GROUP:
-                # a source tree that was never pip-installed still has the built-in samplers
-                from . import samplers as builtin
-
+                # a source tree that was never pip-installed still has the built-in samplers: the
+                # entry point pyproject.toml declares, loaded the same way (the registry imports no
+                # plugin module itself, so the sampler types may use the registry)
+                builtin = _BUILTIN_SAMPLERS.load()
                 if not pm.is_registered(builtin):
                     register_object(pm, builtin, "samplers")
             _load_env_plugins(pm)
@@ -176,10 +179,10 @@ def unregister(plugin) -> None:
                 pm.unregister(p)
 
 
-def sampler_specs() -> dict[str, "SamplerSpec"]:
-    """Every sampler the loaded plugins provide, by name."""
+def sampler_specs() -> dict[str, Any]:
+    """Every sampler the loaded plugins provide: name -> :class:`stomax.samplers.SamplerSpec`."""
     pm = get_plugin_manager(hookspecs.SAMPLER_GROUP)
-    specs: dict[str, SamplerSpec] = {}
+    specs: dict[str, Any] = {}
     owner: dict[str, str] = {}
     for impl in pm.hook.stomax_samplers.get_hookimpls():
         for spec in impl.function() or []:
@@ -233,6 +236,27 @@ def adapter_for(target) -> "Adapter":
         "Pass an upstream model instance or class (e.g. EDM's EnVariationalDiffusion) or an adapter name.")
 
 
+def make_sampler(name: str = "stomax", /, **params) -> Any:
+    """:func:`stomax.sampler`: the sampler ``name`` of a loaded plugin, built from ``params``."""
+    if not isinstance(name, str):
+        raise UnknownSamplerError(f"a sampler name must be a string, got {type(name).__name__} {name!r}")
+    specs = sampler_specs()
+    if name not in specs:
+        raise UnknownSamplerError(f"unknown sampler {name!r}; known samplers: {', '.join(sorted(specs))}")
+    spec = specs[name]
+    moved = sorted({"rng", "seed"} & set(params))
+    if moved:
+        raise SamplerValueError(f"{', '.join(moved)} belong(s) to the noise source, not the sampler: pass "
+                                "them to stomax.use(model, sampler, rng=..., seed=...) or to "
+                                "sample_molecules(..., rng=..., seed=...)")
+    unknown = sorted(set(params) - set(spec.params)) if spec.params else []
+    if unknown:
+        raise SamplerValueError(f"sampler {name!r} takes no parameter {', '.join(unknown)}"
+                                f"{did_you_mean(unknown, spec.params)}; its parameters are: {', '.join(spec.params)}")
+    return spec.factory(**params)
+
+
 __all__ = ["AdapterPlugin", "StomaxError", "adapter_for", "adapter_names", "adapters", "get_adapter",
-           "get_plugin_manager", "hooks", "load_errors", "register", "register_object",
+           "get_plugin_manager", "hooks", "load_errors", "make_sampler", "register", "register_object",
            "sampler_specs", "unregister"]
+

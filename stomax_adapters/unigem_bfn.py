@@ -28,7 +28,7 @@ import torch
 from stomax import loop
 from stomax.adapter import PatchPoint
 from stomax.errors import PatchError, SamplerValueError
-from stomax.noise import FlatNoise
+from stomax.noise import FlatNoise, remove_mean
 from stomax.samplers import ChannelSplit, Coefficients, make_default
 
 from stomax import bfn
@@ -199,14 +199,13 @@ def unigem_bfn_loop(model, active, n_samples, n_nodes, node_mask, edge_mask, con
 
 def _remove_mean_with_mask(x, node_mask, model=None):
     """Zero centre of mass over the real atoms: upstream's ``diffusion_utils.remove_mean_with_mask``
-    (the same op as native) where the model's module has it, else the same formula."""
+    (the same op as native) where the model's module has it, else :func:`stomax.noise.remove_mean`
+    (which leaves a molecule with no atoms at zero instead of dividing by zero)."""
     mod = sys.modules.get(type(model).__module__) if model is not None else None
     fn = getattr(getattr(mod, "diffusion_utils", None), "remove_mean_with_mask", None)
     if fn is not None:
         return fn(x, node_mask)
-    n = node_mask.sum(1, keepdims=True)
-    mean = torch.sum(x, dim=1, keepdim=True) / n
-    return x - mean * node_mask
+    return remove_mean(x, node_mask)
 
 
 def patch_points(adapter, target) -> list[PatchPoint]:

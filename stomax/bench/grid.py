@@ -17,8 +17,8 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Sequence
 
-from ..errors import SamplerValueError
-from ..params import did_you_mean, parse_value
+from ..errors import SamplerValueError, did_you_mean
+from ..params import parse_value
 
 #: groups of parameters that are alternative axes of one sampler (joined, not multiplied)
 EXCLUSIVE_AXES: tuple[tuple[str, ...], ...] = (("p_prime", "p_double_prime"),)

@@ -9,13 +9,12 @@ training steps and wall time, data split, hardware, resume command).
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import pathlib
 
 import torch
 
-from .._io import atomic_path
+from .._io import atomic_path, sha256_file
 from .model import EGNNDynamics, count_parameters
 
 WEIGHTS_DIR = pathlib.Path(__file__).resolve().parent / "weights"
@@ -61,7 +60,7 @@ def export(run_dir: str, out_dir: pathlib.Path = WEIGHTS_DIR, name: str = "qm9_s
         "data": "QM9 via qm9pack, EDM's train split (100,000 molecules; np.random.seed(0) "
                 "permutation of 130,831 in ascending GDB order, first 100,000), size-bucketed batches",
         "hardware": cfg.get("hardware"),
-        "sha256": hashlib.sha256(pt.read_bytes()).hexdigest(),
+        "sha256": sha256_file(pt),
         "resume": f"python -m stomax.embedded.train --out RUN_DIR --init stomax/embedded/weights/{name}.pt "
                   f"(warm start from these EMA weights; optimiser state is not shipped) or, with the "
                   f"run directory, python -m stomax.embedded.train --out RUN_DIR (exact resume)",

@@ -1,7 +1,6 @@
 """The embedded model object and the loader for the packaged weights."""
 from __future__ import annotations
 
-import hashlib
 import json
 from importlib import resources
 
@@ -11,6 +10,7 @@ from torch import nn
 from .layout import ATOM_DECODER, QM9_N_NODES  # noqa: F401 - part of this module's public names
 from .model import EGNNDynamics, count_parameters
 from .schedule import Schedule
+from .._io import sha256_bytes
 from ..errors import InputValueError
 
 __all__ = ["EmbeddedModel", "load_embedded", "weights_path", "QM9_N_NODES", "ATOM_DECODER"]
@@ -104,7 +104,7 @@ def load_embedded(device: str = "cpu", path=None, autocast: str | None = None) -
     for p_ in net.parameters():
         p_.requires_grad_(False)
     info.setdefault("n_params", count_parameters(net))
-    info["checkpoint_sha256"] = hashlib.sha256(data).hexdigest()
+    info["checkpoint_sha256"] = sha256_bytes(data)
     model = EmbeddedModel(net, Schedule(info.get("T", 1000)), info)
     if autocast == "bf16":
         model.autocast_dtype = torch.bfloat16

@@ -24,15 +24,9 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
+from ..noise import remove_mean  # noqa: F401 - one implementation; part of this module's names
+
 __all__ = ["EGNNLayer", "EGNNDynamics", "remove_mean", "edge_mask_from_nodes"]
-
-
-def remove_mean(x: torch.Tensor, node_mask: torch.Tensor) -> torch.Tensor:
-    """Project x (B, N, 3) to zero centre of mass over the unmasked atoms."""
-    m = node_mask.to(x.dtype).unsqueeze(-1)
-    n = m.sum(1, keepdim=True).clamp(min=1.0)
-    mean = (x * m).sum(1, keepdim=True) / n
-    return (x - mean) * m
 
 
 def edge_mask_from_nodes(node_mask: torch.Tensor) -> torch.Tensor:
