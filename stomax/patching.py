@@ -17,7 +17,7 @@ import types
 from dataclasses import dataclass, field
 from typing import Any, Iterator
 
-from .adapter import Adapter, PatchPoint
+from .adapter import Adapter, LoadedModel, PatchPoint
 from .errors import PatchError, SamplerValueError
 from .plugins import adapter_for
 from .samplers import Sampler
@@ -175,8 +175,9 @@ def use(target, sampler="stomax", /, *, rng: str = "global", seed: int = 0, opti
         all_threads: bool = False, **params) -> Iterator[ActivePatch]:
     """Inside the block, ``target``'s own sampling code runs with ``sampler``.
 
-    ``target``: an upstream model instance or class, or an adapter name (``"edm"``: the class
-    of that codebase, which must already be imported).  ``sampler``: a name or a
+    ``target``: an upstream model instance or class, what an adapter's ``load_model()``
+    returns (a :class:`~stomax.adapter.LoadedModel`: its upstream ``module`` is patched), or an
+    adapter name (``"edm"``: the class of that codebase, which must already be imported).  ``sampler``: a name or a
     :class:`~stomax.samplers.Sampler`; ``params`` go to :func:`stomax.sampler`.  ``rng``:
     ``"global"`` (the global torch RNG in the upstream order: ``default`` reproduces native
     samples for the same ``torch.manual_seed``) or ``"per_molecule"`` (each molecule its own
@@ -186,6 +187,8 @@ def use(target, sampler="stomax", /, *, rng: str = "global", seed: int = 0, opti
     """
     s = resolve_sampler(sampler, params)
     seed = check_noise(rng, seed)
+    if isinstance(target, LoadedModel):  # what an adapter's load_model() returns
+        target = target.module
     adapter = adapter_for(target)
     options = adapter.check_options(dict(options or {}))
     if isinstance(target, str):

@@ -86,3 +86,20 @@ def test_unknown_target():
     with pytest.raises(AdapterError, match="Other"):
         with stomax.use(Other(), "stomax"):
             pass
+
+
+def test_use_accepts_what_load_model_returns():
+    """`stomax.use(model, ...)` on an adapter's LoadedModel patches its upstream module."""
+    import numpy as np
+
+    import stomax
+    from stomax.embedded.sample import sample
+    from stomax_adapters.embedded import ADAPTER
+
+    model = ADAPTER.load_model()
+    with stomax.use(model, "interp", p_prime=0.5):
+        got = model.module.sample(3, n_steps=4, seed=1)
+    want = sample(model.module, 3, stomax.sampler("interp", p_prime=0.5), n_steps=4, seed=1)
+    native = model.module.sample(3, n_steps=4, seed=1)
+    assert np.array_equal(got["positions"], want["positions"])
+    assert not np.array_equal(native["positions"], want["positions"])
