@@ -30,6 +30,60 @@ def _walkthrough_block(marker: str = "demo walk-through") -> str:
     return m.group(1)
 
 
+def edm_script_requirements() -> list[str]:
+    """The packages the README says EDM's scripts import beyond stomax (`pip install ...`)."""
+    m = re.search(r"<!-- edm script requirements[^>]*-->\s*`pip install ([^`]+)`", README.read_text())
+    assert m, "README.md lost its list of what EDM's scripts import beyond stomax"
+    return m.group(1).split()
+
+
+#: import names of what stomax itself installs (pyproject.toml's dependencies)
+STOMAX_IMPORTS = {"torch", "numpy", "pluggy", "click", "rdkit", "tqdm", "matplotlib", "mpl_toolkits", "qm9pack"}
+
+
+def script_imports(root: Path, script: str) -> set[str]:
+    """Third-party top-level modules imported at module level by ``script`` and every checkout
+    module it reaches that way (what running it needs installed)."""
+    import ast
+    import warnings
+
+    def local(name: str) -> Path | None:
+        for p in (root / (name.replace(".", "/") + ".py"), root / name.replace(".", "/") / "__init__.py"):
+            if p.exists():
+                return p
+        return (root / name.split(".")[0]).is_dir() or None
+
+    seen, out, todo = set(), set(), [root / script]
+    while todo:
+        f = todo.pop()
+        if f in seen:
+            continue
+        seen.add(f)
+        with warnings.catch_warnings():  # upstream's invalid escape sequences are not ours to report
+            warnings.simplefilter("ignore")
+            tree = ast.parse(f.read_text())
+        for node in tree.body:  # module level only: lazy imports run on demand
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+            else:
+                continue
+            for name in names:
+                hit = local(name)
+                if isinstance(hit, Path):
+                    todo.append(hit)
+                elif hit is None and name.split(".")[0] not in sys.stdlib_module_names:
+                    out.add(name.split(".")[0])
+    return out
+
+
+@pytest.mark.integration
+def test_readme_names_exactly_what_edms_eval_script_imports_beyond_stomax():
+    needed = script_imports(upstream_repo("edm"), "eval_analyze.py") - STOMAX_IMPORTS
+    assert sorted(needed) == sorted(edm_script_requirements())
+
+
 def _git(root, *args):
     return subprocess.run(["git", "-c", "user.email=t@t", "-c", "user.name=t", *args], cwd=root, check=True,
                           capture_output=True, text=True).stdout
@@ -49,6 +103,12 @@ def _fresh_clone(src: Path, dst: Path) -> Path:
 @pytest.mark.integration
 @pytest.mark.slow
 def test_readme_demo_walkthrough_on_a_fresh_edm_clone(tmp_path):
+    import importlib.util
+
+    missing = [m for m in edm_script_requirements() if importlib.util.find_spec(m) is None]
+    if missing:
+        pytest.skip(f"EDM's eval_analyze.py needs {', '.join(missing)} (README: pip install "
+                    f"{' '.join(edm_script_requirements())})")
     src = upstream_repo("edm")
     clone = _fresh_clone(src, tmp_path / "edm")
     assert _git(clone, "status", "--porcelain") == ""
