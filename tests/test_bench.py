@@ -559,3 +559,41 @@ def test_refused_runs_leave_no_upstream_log_behind(tmp_path, monkeypatch):
     refused = bench("--samplers", "stomax", "--n-samples", 3, "--out", out, ok=False)  # another config
     assert refused.exit_code != 0 and "another configuration" in refused.output
     assert list((tmp_path / "tmp").iterdir()) == []
+
+
+def test_local_workers_give_bit_identical_shards(tmp_path, monkeypatch):
+    """The local executor's worker processes sample every shard as the serial run does."""
+    import json
+
+    from stomax.bench import executors
+    from stomax.bench.runner import run_bench
+
+    pooled = []
+    real = executors.run_pool
+    monkeypatch.setattr(executors, "run_pool", lambda tasks, **kw: pooled.append(len(tasks)) or real(tasks, **kw))
+    kw = dict(model=["embedded"], samplers="default,stomax", steps="4", n_samples=4, shard_size=2,
+              data_row=False, molecules=None, progress=False, echo=lambda *_: None)
+    run_bench(out=str(tmp_path / "one"), workers=1, **kw)
+    assert pooled == []
+    run_bench(out=str(tmp_path / "two"), workers=2, **kw)
+    assert pooled == [4]
+
+    def shas(out):
+        return {p.relative_to(out).as_posix(): json.loads(p.read_text())["samples_sha256"]
+                for p in sorted((out / "shards").glob("*/s*.json"))}
+
+    one, two = shas(tmp_path / "one"), shas(tmp_path / "two")
+    assert len(one) == 4 and one == two
+    def metrics(out):
+        return [{k: v for k, v in r.items() if k not in ("env", "sampling_seconds")}
+                for r in json.loads((out / "results.json").read_text())["rows"]]
+
+    assert metrics(tmp_path / "one") == metrics(tmp_path / "two")
+
+
+def test_cli_default_workers_are_the_cores_available():
+    import os
+
+    from stomax.bench.executors import default_workers
+
+    assert default_workers("cpu") == len(os.sched_getaffinity(0)) and default_workers("cuda:0") == 1

@@ -74,7 +74,11 @@ def _fail(exc: Exception):
 @click.option("--data-row/--no-data-row", default=True, show_default=True,
               help="Add the paper's 'Data' row: training molecules scored the same way (QM9).")
 @click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
-              help="local: this process; ray: one Ray task per shard (pip install 'stomax[ray]').")
+              help="local: worker processes on this machine (--workers); ray: one Ray task per shard "
+                   "(pip install 'stomax[ray]').")
+@click.option("--workers", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Sampling processes of the local executor, one shard each at a time (0 = one per "
+                   "core available, 1 on a GPU). The samples do not depend on it.")
 @click.option("--device", default="auto", show_default=True, help="cpu, cuda, cuda:1 or auto.")
 @click.option("--threads", type=click.IntRange(min=0), default=1, show_default=True,
               help="torch CPU threads per sampling process (0 = torch's default). 1 is fastest on a "
@@ -94,7 +98,7 @@ def _fail(exc: Exception):
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bars.")
 @click.pass_context
 def bench_command(ctx, models, checkouts, samplers, params, steps, n_samples, seeds, batch_size,
-                  shard_size, out, dataset, protocol, novelty, data_row, executor, device, threads, ray_address,
+                  shard_size, out, dataset, protocol, novelty, data_row, executor, workers, device, threads, ray_address,
                   ray_num_cpus, plugins, write_mols, png_molecules, report_only, progress):
     """Benchmark samplers on a trained model: the paper's table (and Fig. 1 for
     interpolation sweeps), from resumable shards.
@@ -115,7 +119,7 @@ def bench_command(ctx, models, checkouts, samplers, params, steps, n_samples, se
         run_bench(model=list(models), checkout=list(checkouts), samplers=samplers, params=params, steps=steps,
                   n_samples=n_samples, seeds=seeds, batch_size=batch_size, shard_size=shard_size,
                   out=out, dataset=dataset, protocol=protocol, executor=executor,
-                  device=_device(device), threads=threads, plugins=plugins, ray_address=ray_address,
+                  device=_device(device), threads=threads, workers=workers, plugins=plugins, ray_address=ray_address,
                   ray_num_cpus=ray_num_cpus, novelty=novelty, data_row=data_row,
                   molecules=png_molecules if write_mols else None, progress=progress, echo=click.echo)
     except BrokenPipeError:

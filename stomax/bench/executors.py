@@ -1,5 +1,7 @@
-"""Executors: who runs the shards.  ``local`` (default): this process, one shard after another,
-the model loaded once.  ``ray``: one Ray task per shard (``num_gpus=1`` per task when the
+"""Executors: who runs the shards.  ``local`` (default): worker processes on this machine
+(``workers``, default the cores available; one worker: this process, one shard after another),
+each loading the model once and returning its samples, which this process writes as they
+arrive; the samples do not depend on the number of workers.  ``ray``: one Ray task per shard (``num_gpus=1`` per task when the
 cluster has GPUs), each worker loading the model once and returning its samples, which this
 process writes as they arrive.  Both sample through :func:`stomax.bench.worker.sample_shard`
 and store through :meth:`stomax.bench.store.Store.write_shard`, so they write the same files;
@@ -24,10 +26,25 @@ def _bar(total: int, desc: str, enabled: bool):
                 leave=True, smoothing=0.1)
 
 
+def default_workers(device: str = "cpu") -> int:
+    """The local executor's default: one worker per core this process may use (one on a GPU)."""
+    if str(device).startswith("cuda"):
+        return 1
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def run_local(tasks: Sequence[dict], adapter, model, *, progress: bool = True,
-              labels: dict[str, str] | None = None, on_done: Callable[[dict], None] | None = None) -> list[dict]:
-    """Run ``tasks`` here, in order.  A kill loses at most the shard in flight."""
+              labels: dict[str, str] | None = None, on_done: Callable[[dict], None] | None = None,
+              workers: int = 1, plugins: Sequence[str] = ()) -> list[dict]:
+    """Run ``tasks`` on this machine: with ``workers`` > 1 in that many worker processes (see
+    :func:`run_pool`), else here, in order.  A kill loses at most the shards in flight."""
     from .worker import run_shard
+
+    if workers > 1 and len(tasks) > 1:
+        return run_pool(tasks, workers=workers, plugins=plugins, progress=progress, on_done=on_done)
 
     labels = labels or {}
     total = sum(t["ref"]["count"] for t in tasks)
@@ -52,6 +69,60 @@ def run_local(tasks: Sequence[dict], adapter, model, *, progress: bool = True,
     return manifests
 
 
+def _die_with_parent() -> None:
+    """A local worker process ends when the process that started it does (even on kill -9)."""
+    import signal
+
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the worker ends when its queue closes
+        pass
+
+
+def _local_worker(task: dict, plugins: list, device: str) -> tuple[dict, dict]:
+    return _worker(task, plugins, device, "local")
+
+
+def run_pool(tasks: Sequence[dict], *, workers: int, plugins: Sequence[str] = (), progress: bool = True,
+             on_done: Callable[[dict], None] | None = None) -> list[dict]:
+    """Sample ``tasks`` in ``workers`` fresh processes (each loads the model once, as a Ray worker
+    does); this process writes each shard as it arrives.  Every shard is sampled as the serial
+    run samples it (per-molecule seeds, the same threads), so the files are bit-identical."""
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    from .worker import store_shard
+
+    n = min(int(workers), len(tasks))
+    pool = ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_die_with_parent)
+    manifests = []
+    finished = False
+    try:
+        with _bar(sum(t["ref"]["count"] for t in tasks), f"sampling ({n} workers)", progress) as bar:
+            pending = {pool.submit(_local_worker, dict(t), list(plugins), t.get("device", "cpu")): t
+                       for t in tasks}
+            while pending:
+                done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+                for f in done:
+                    t = pending.pop(f)
+                    arrays, manifest = f.result()
+                    m = store_shard(t, arrays, manifest)
+                    bar.update(t["ref"]["count"])
+                    manifests.append(m)
+                    if on_done is not None:
+                        on_done(m)
+        finished = True
+    finally:
+        if not finished:  # an error or Ctrl-C: the shards in flight are not waited for
+            for proc in list(getattr(pool, "_processes", None) or {}.values()):
+                proc.kill()
+        pool.shutdown(wait=finished, cancel_futures=True)
+    return manifests
+
+
 # --------------------------------------------------------------------------- ray
 
 _WORKER_MODELS: dict = {}
@@ -60,6 +131,11 @@ _WORKER_MODELS: dict = {}
 def _ray_worker(task: dict, plugins: list, device: str) -> tuple[dict, dict]:
     """Body of one Ray task (runs in a Ray worker process): sample, return (arrays, manifest);
     the driver writes the shard, so workers need no shared filesystem."""
+    return _worker(task, plugins, device, "ray")
+
+
+def _worker(task: dict, plugins: list, device: str, executor: str) -> tuple[dict, dict]:
+    """Sample one shard in a worker process (the model loaded once per process)."""
     from ..plugins import get_adapter
     from .worker import load_plugins, sample_shard, set_threads
 
@@ -76,7 +152,7 @@ def _ray_worker(task: dict, plugins: list, device: str) -> tuple[dict, dict]:
         with upstream_output(io.StringIO(), "loading the model (worker)"):  # the driver logged it already
             _WORKER_MODELS[key] = (adapter, adapter.load_model(m.get("path"), m.get("checkout"), device))
     adapter, model = _WORKER_MODELS[key]
-    task = {**task, "device": device, "executor": "ray"}
+    task = {**task, "device": device, "executor": executor}
     return sample_shard(adapter, model, task)
 
 

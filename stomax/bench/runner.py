@@ -12,7 +12,7 @@ from .._log import upstream_output
 from ..errors import StomaxError
 from .evaluation import training_sample_row
 from .evaluation import evaluate_cell
-from .executors import EXECUTORS, check_ray_address, import_ray, run_local, run_ray
+from .executors import EXECUTORS, check_ray_address, default_workers, import_ray, run_local, run_ray
 from .grid import BenchConfigError, expand, parse_param, parse_samplers, parse_seeds, parse_steps
 from .plan import DEFAULT_SHARD_SIZE, BenchPlan, parse_model, plan_from_record, unique_labels
 from .plots import draw_interpolation
@@ -68,12 +68,14 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
               shard_size: int | None = None, out: str | Path | None = None,
               dataset: str | None = None, protocol: str = "edm", executor: str = "local",
               device: str = "cpu", plugins: Sequence[str] = (), ray_address: str | None = None,
-              ray_num_cpus: int | None = None, threads: int | None = 1,
+              ray_num_cpus: int | None = None, threads: int | None = 1, workers: int | None = 1,
               novelty: bool = False, data_row: bool = True, molecules: int = MOLECULES_DRAWN,
               progress: bool = True, echo: Callable[[str], None] = print) -> dict:
     """Run (or resume) a bench and write its reports.  Returns ``{"out", "rows", "markdown",
     "figures", "sampled", "reused"}``.  ``molecules``: write ``OUT/molecules/<row>.sdf`` and a
-    PNG of the first ``molecules`` molecules per row (0: the SDF only, None: neither)."""
+    PNG of the first ``molecules`` molecules per row (0: the SDF only, None: neither).
+    ``workers``: worker processes of the local executor (0 or None: one per core available,
+    one on a GPU); the samples do not depend on it."""
     if executor not in EXECUTORS:
         raise BenchConfigError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     if executor == "ray":
@@ -166,7 +168,8 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
             if executor == "local":
                 for adapter, obj, tasks in zip(adapters, loaded, todo):
                     if tasks:
-                        run_local(tasks, adapter, obj, progress=progress, labels=row_labels)
+                        run_local(tasks, adapter, obj, progress=progress, labels=row_labels,
+                                  workers=workers or default_workers(device), plugins=list(plugins))
             else:
                 del loaded
                 run_ray([t for tasks in todo for t in tasks], plugins=list(plugins), address=ray_address,
