@@ -69,18 +69,6 @@ def run_local(tasks: Sequence[dict], adapter, model, *, progress: bool = True,
     return manifests
 
 
-def _die_with_parent() -> None:
-    """A local worker process ends when the process that started it does (even on kill -9)."""
-    import signal
-
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):  # not Linux: the worker ends when its queue closes
-        pass
-
-
 def _local_worker(task: dict, plugins: list, device: str) -> tuple[dict, dict]:
     return _worker(task, plugins, device, "local")
 
@@ -93,11 +81,12 @@ def run_pool(tasks: Sequence[dict], *, workers: int, plugins: Sequence[str] = ()
     import multiprocessing
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
+    from ..evaluate._rdkit import _die_with_parent  # a worker ends with this process, even on kill -9
     from .worker import store_shard
 
     n = min(int(workers), len(tasks))
     pool = ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_die_with_parent)
+                               initializer=_die_with_parent, initargs=(os.getpid(),))
     manifests = []
     finished = False
     try:
@@ -117,7 +106,7 @@ def run_pool(tasks: Sequence[dict], *, workers: int, plugins: Sequence[str] = ()
         finished = True
     finally:
         if not finished:  # an error or Ctrl-C: the shards in flight are not waited for
-            for proc in list(getattr(pool, "_processes", None) or {}.values()):
+            for proc in list((getattr(pool, "_processes", None) or {}).values()):
                 proc.kill()
         pool.shutdown(wait=finished, cancel_futures=True)
     return manifests
