@@ -101,3 +101,34 @@ def test_parallel_scoring_with_the_guard_equals_serial_scoring():
     a = evaluate(P, T, M, n_jobs=1)
     b = evaluate(P, T, M, n_jobs=2)
     assert [(m.valid, m.smiles) for m in a.molecules] == [(m.valid, m.smiles) for m in b.molecules]
+
+
+def test_killing_a_bench_run_leaves_no_sampling_worker(tmp_path):
+    """The local executor's worker processes (--workers 2) die with `stomax bench` on kill -9."""
+    tag = uuid.uuid4().hex
+    env = {**os.environ, "STOMAX_ORPHAN_TAG": tag, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.Popen([sys.executable, "-c", "from stomax.cli import main; main()", "bench", "--steps", "400",
+                             "--n-samples", "4", "--shard-size", "1", "--workers", "2", "--no-data-row",
+                             "--no-progress", "--out", str(tmp_path / "b")],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline, workers = time.time() + 120, []
+        while time.time() < deadline and len(workers) < 2:
+            workers = [p for p in tagged(tag) if p != proc.pid and alive(p)]
+            assert proc.poll() is None, "the run ended before its workers started"
+            time.sleep(0.1)
+        assert len(workers) >= 2, "no sampling workers started in 120 s"
+        time.sleep(2)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+        time.sleep(10)
+        left = [p for p in tagged(tag) if alive(p)]
+        assert left == [], f"sampling workers {left} outlived their parent"
+    finally:
+        for p in tagged(tag):
+            try:
+                os.kill(p, signal.SIGKILL)
+            except OSError:
+                pass
+        if proc.poll() is None:
+            proc.kill()
