@@ -1,11 +1,10 @@
 """Executors: who runs the shards.  ``local`` (default): worker processes on this machine
-(``workers``, default the cores available; one worker: this process, one shard after another),
-each loading the model once and returning its samples, which this process writes as they
-arrive; the samples do not depend on the number of workers.  ``ray``: one Ray task per shard (``num_gpus=1`` per task when the
-cluster has GPUs), each worker loading the model once and returning its samples, which this
-process writes as they arrive.  Both sample through :func:`stomax.bench.worker.sample_shard`
-and store through :meth:`stomax.bench.store.Store.write_shard`, so they write the same files;
-there is no scheduler of our own beyond Ray's.
+(``workers``, default one per core available; with one worker, this process, one shard after
+another); ``ray``: one Ray task per shard (``num_gpus=1`` per task when the cluster has GPUs).
+Every worker loads the model once and returns its samples, which this process writes as they
+arrive.  All sample through :func:`stomax.bench.worker.sample_shard` and store through
+:meth:`stomax.bench.store.Store.write_shard`, so they write the same files whatever the number of
+workers; the only scheduling is a process pool's (local) or Ray's.
 """
 from __future__ import annotations
 
