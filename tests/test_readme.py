@@ -31,5 +31,7 @@ def test_readme_python_block_runs_as_written(line, code, tmp_path):
     if need and not os.environ.get(need.group(1)):
         pytest.skip(f"README line {line}: needs {need.group(1)}")
     (tmp_path / "snippet.py").write_text(code)
-    out = subprocess.run([sys.executable, "snippet.py"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(README.parent), os.environ.get("PYTHONPATH", "")])}
+    out = subprocess.run([sys.executable, "snippet.py"], cwd=tmp_path, env=env, capture_output=True, text=True,
+                         timeout=600)
     assert out.returncode == 0, f"README line {line}:\n{out.stderr[-3000:]}"
