@@ -55,26 +55,27 @@ def big_file(tmp_path_factory):
     return path
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
-def test_killing_a_scoring_run_leaves_no_worker(big_file, sig):
+def kill_run_and_check_workers(args, sig, *, n_workers: int = 1, settle: float = 0.3, what: str = "scoring"):
+    """Start the CLI with ``args`` (its processes tagged), wait for ``n_workers`` workers, send the
+    run ``sig`` and assert that no worker outlives it."""
     tag = uuid.uuid4().hex
     env = {**os.environ, "STOMAX_ORPHAN_TAG": tag, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    proc = subprocess.Popen([sys.executable, "-c", "from stomax.cli import main; main()", "eval", str(big_file),
-                             "--n-jobs", "2"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen([sys.executable, "-c", "from stomax.cli import main; main()", *args],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     workers = []
     try:
         deadline = time.time() + 120
-        while time.time() < deadline and not workers:
+        while time.time() < deadline and len(workers) < n_workers:
             workers = [p for p in tagged(tag) if p != proc.pid and alive(p)]
             assert proc.poll() is None, "the run ended before its workers started"
             time.sleep(0.05)
-        assert workers, "no scoring worker started in 120 s"
-        time.sleep(0.3)
+        assert len(workers) >= n_workers, f"no {what} worker started in 120 s"
+        time.sleep(settle)
         os.kill(proc.pid, sig)
         proc.wait(30)
         time.sleep(10)
         left = [p for p in tagged(tag) if alive(p)]
-        assert left == [], f"scoring workers {left} outlived their parent"
+        assert left == [], f"{what} workers {left} outlived their parent"
     finally:
         for p in tagged(tag):
             try:
@@ -83,6 +84,11 @@ def test_killing_a_scoring_run_leaves_no_worker(big_file, sig):
                 pass
         if proc.poll() is None:
             proc.kill()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
+def test_killing_a_scoring_run_leaves_no_worker(big_file, sig):
+    kill_run_and_check_workers(["eval", str(big_file), "--n-jobs", "2"], sig)
 
 
 def test_a_worker_whose_parent_is_already_gone_exits_at_once():
@@ -105,30 +111,6 @@ def test_parallel_scoring_with_the_guard_equals_serial_scoring():
 
 def test_killing_a_bench_run_leaves_no_sampling_worker(tmp_path):
     """The local executor's worker processes (--workers 2) die with `stomax bench` on kill -9."""
-    tag = uuid.uuid4().hex
-    env = {**os.environ, "STOMAX_ORPHAN_TAG": tag, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    proc = subprocess.Popen([sys.executable, "-c", "from stomax.cli import main; main()", "bench", "--steps", "400",
-                             "--n-samples", "4", "--shard-size", "1", "--workers", "2", "--no-data-row",
-                             "--no-progress", "--out", str(tmp_path / "b")],
-                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        deadline, workers = time.time() + 120, []
-        while time.time() < deadline and len(workers) < 2:
-            workers = [p for p in tagged(tag) if p != proc.pid and alive(p)]
-            assert proc.poll() is None, "the run ended before its workers started"
-            time.sleep(0.1)
-        assert len(workers) >= 2, "no sampling workers started in 120 s"
-        time.sleep(2)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(30)
-        time.sleep(10)
-        left = [p for p in tagged(tag) if alive(p)]
-        assert left == [], f"sampling workers {left} outlived their parent"
-    finally:
-        for p in tagged(tag):
-            try:
-                os.kill(p, signal.SIGKILL)
-            except OSError:
-                pass
-        if proc.poll() is None:
-            proc.kill()
+    kill_run_and_check_workers(["bench", "--steps", "400", "--n-samples", "4", "--shard-size", "1", "--workers", "2",
+                                "--no-data-row", "--no-progress", "--out", str(tmp_path / "b")],
+                               signal.SIGKILL, n_workers=2, settle=2, what="sampling")
