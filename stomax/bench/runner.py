@@ -14,8 +14,8 @@ from .._log import upstream_output
 from ..errors import StomaxError
 from .evaluation import classifier_lower_bound, training_sample_row
 from .evaluation import evaluate_cell
-from .executors import (EXECUTORS, RAY_TIMEOUT, BenchRayError, RayFailure, import_ray, ray_session, run_local,
-                        run_ray)
+from .executors import (EXECUTORS, RAY_TIMEOUT, BenchRayError, RayFailure, default_workers, import_ray,
+                        ray_session, run_local, run_ray)
 from .grid import BenchConfigError, expand, parse_param, parse_samplers, parse_seeds, parse_steps
 from .plan import DEFAULT_SHARD_SIZE, BenchPlan, parse_model, plan_from_record, unique_labels
 from .plots import draw_interpolation
@@ -72,6 +72,7 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
               dataset: str | None = None, protocol: str = "edm", executor: str = "local",
               device: str = "cpu", plugins: Sequence[str] = (), ray_address: str | None = None,
               ray_num_cpus: int | None = None, ray_timeout: float = RAY_TIMEOUT, threads: int | None = 1,
+              workers: int | None = 1,
               novelty: bool = False, data_row: bool = True, molecules: int = MOLECULES_DRAWN,
               classifier: str | Path | None = None,
               progress: bool = True, echo: Callable[[str], None] = print,
@@ -82,7 +83,8 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
     ``classifier``: a property classifier directory (EDM's ``qm9/property_prediction``): the
     table gets ``MAE(<property>)`` for a conditional model's rows.  ``command``: the command
     line that started the run (without ``--out``), quoted back as the command that resumes
-    when Ray fails under it."""
+    when Ray fails under it.  ``workers``: worker processes of the local executor (0 or None:
+    one per core available, one on a GPU); the samples do not depend on it."""
     if executor not in EXECUTORS:
         raise BenchConfigError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     if batch_size < 1:
@@ -99,7 +101,7 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
             model=model, checkout=checkout, cells=cells, seed_list=seed_list, n_samples=n_samples,
             batch_size=batch_size, shard_size=shard_size, out=out, dataset=dataset,
             executor=executor, device=device, plugins=plugins, ray_timeout=ray_timeout, threads=threads,
-            progress=progress, echo=echo, command=command)
+            workers=workers, progress=progress, echo=echo, command=command)
     result = render_report(root, protocol=protocol, novelty=novelty, data_row=data_row,
                            molecules=molecules, classifier=classifier, progress=progress, echo=echo)
     result.update(sampled=n_todo, reused=reused)
@@ -107,7 +109,7 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
 
 
 def _plan_and_sample(*, model, checkout, cells, seed_list, n_samples, batch_size, shard_size, out, dataset,
-                     executor, device, plugins, ray_timeout, threads, progress, echo,
+                     executor, device, plugins, ray_timeout, threads, workers, progress, echo,
                      command) -> tuple[int, int, Path]:
     """Load the models, plan the shards, claim ``out`` and sample what is not done yet;
     returns (shards sampled, shards reused, the output directory)."""
@@ -200,7 +202,8 @@ def _plan_and_sample(*, model, checkout, cells, seed_list, n_samples, batch_size
             if executor == "local":
                 for adapter, obj, tasks in zip(adapters, loaded, todo):
                     if tasks:
-                        run_local(tasks, adapter, obj, progress=progress, labels=row_labels)
+                        run_local(tasks, adapter, obj, progress=progress, labels=row_labels,
+                                  workers=workers or default_workers(device), plugins=list(plugins))
             else:
                 del loaded
                 try:
