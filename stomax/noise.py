@@ -13,6 +13,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from .errors import SamplerValueError
+
 
 def as_mask(node_mask: torch.Tensor | None, x: torch.Tensor) -> torch.Tensor | None:
     """``node_mask`` as a (B, N, 1) tensor of ``x``'s dtype (accepts (B, N) or (B, N, 1))."""
@@ -133,13 +135,14 @@ class PerMoleculeNoise:
             counts = first.sum(dim=-1).round().to(torch.long)
             # real atoms must come first (padding at the end), as in every upstream codebase
             if not torch.equal(first.bool(), torch.arange(like.shape[-2]).unsqueeze(0) < counts.unsqueeze(1)):
-                raise ValueError("per-molecule noise needs node masks with the real atoms first")
+                raise SamplerValueError("per-molecule noise needs node masks with the real atoms first "
+                                        "(padding at the end of each molecule's row)")
             self._mask, self._counts = node_mask, counts.tolist()
         return self._counts
 
     def __call__(self, like: torch.Tensor, node_mask=None, n_com_dims: int = 3) -> torch.Tensor:
         if like.shape[0] != len(self.generators):
-            raise ValueError(f"noise for {like.shape[0]} molecules requested, "
+            raise SamplerValueError(f"noise for {like.shape[0]} molecules requested, "
                              f"but this source holds {len(self.generators)}")
         out = torch.zeros(like.shape, dtype=like.dtype)
         counts = self.counts(node_mask, like)

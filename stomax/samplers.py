@@ -209,7 +209,7 @@ class Sampler:
     @classmethod
     def from_config(cls, config: Mapping[str, Any]) -> "Sampler":
         """The sampler a :meth:`config` describes (through the registry, so plugin samplers too)."""
-        import stomax
+        from .plugins import make_sampler
 
         config = dict(config)
         name = config.get("name")
@@ -220,7 +220,7 @@ class Sampler:
             kwargs["var"] = config["var"]
         if config.get("temperature", 1.0) != 1.0:
             kwargs["temperature"] = config["temperature"]
-        s = stomax.sampler(name, **kwargs)
+        s = make_sampler(name, **kwargs)
         if config.get("mean") is not None and s.mean != config["mean"]:
             raise SamplerValueError(f"sampler config {config!r} does not round-trip: the registered "
                                     f"{name!r} has mean {s.mean!r}")

@@ -75,8 +75,9 @@ class Solver(Sampler):
                                 noise, x0_hat=state.x0_hat, t=state.t, s=state.s,
                                 validate=not (history is not None and history.validated))
 
-    def solve(self, state, eps_hat, coeffs, noise, history, denoise) -> StepOutput:  # pragma: no cover
-        raise NotImplementedError
+    def solve(self, state, eps_hat, coeffs, noise, history, denoise) -> StepOutput:
+        """One step; a solver that adds nothing takes its first-order step."""
+        return self.first_order(state, eps_hat, coeffs, noise, history)
 
 
 # ------------------------------------------------------------------- host-side helpers

@@ -14,18 +14,16 @@
 from __future__ import annotations
 
 import numbers
-from typing import TYPE_CHECKING, Callable, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
 
 from stomax import loop
-from stomax.errors import SamplerValueError
+from stomax.errors import InputValueError, SamplerValueError
 
 from .layout import MAX_N_NODES, NORM_CHARGE, NORM_ONEHOT, NORM_X, n_nodes_distribution
 
-if TYPE_CHECKING:  # pragma: no cover
-    from .loader import EmbeddedModel
 
 __all__ = ["sample", "draw_num_atoms", "make_grid"]
 
@@ -48,13 +46,13 @@ def make_grid(T: int, n_steps: int | None = None, grid=None, spacing: str = "uni
     if g and all(isinstance(v, float) for v in g) and max(g) <= 1.0:
         k = [round(v * T) for v in g]
         if any(abs(v * T - kk) > 1e-6 for v, kk in zip(g, k)):
-            raise ValueError("grid times must lie on the 1/T lattice (t = k/T); the schedule is a "
+            raise SamplerValueError("grid times must lie on the 1/T lattice (t = k/T); the schedule is a "
                              f"table on that lattice (T={T})")
         g = k
     g = [int(v) for v in g]
     check_grid(g)
     if g[0] != T or g[-1] != 0:
-        raise ValueError(f"the grid must run from T={T} (pure noise) to 0, got {g[0]}..{g[-1]}")
+        raise SamplerValueError(f"the grid must run from T={T} (pure noise) to 0, got {g[0]}..{g[-1]}")
     return g
 
 
@@ -68,7 +66,7 @@ def _as_sampler(sampler):
 
 
 @torch.no_grad()
-def _sample_batch(model: EmbeddedModel, n: int, indices, grid, sampler, seed, progress=None,
+def _sample_batch(model: torch.nn.Module, n: int, indices, grid, sampler, seed, progress=None,
                   start=None, state=None):
     """One same-size batch over ``grid`` (integer timesteps) through :func:`stomax.loop.sample`,
     then the t = 0 decode, on the model's device; the results come to the host once, at the end.
@@ -107,7 +105,7 @@ def _sample_batch(model: EmbeddedModel, n: int, indices, grid, sampler, seed, pr
     return out[..., :3].astype(np.float32), out[..., 3].astype(np.int64), out[..., 4].astype(np.int64)
 
 
-def sample(model: EmbeddedModel, n_samples: int, sampler="default", *, n_steps: int | None = None,
+def sample(model: torch.nn.Module, n_samples: int, sampler="default", *, n_steps: int | None = None,
            grid=None, spacing: str = "uniform", seed: int = 0, first_index: int = 0, batch_size: int = 100,
            num_atoms: Sequence[int] | None = None, max_n_nodes: int = MAX_N_NODES,
            progress: Callable[[int], None] | None = None) -> dict:
@@ -134,7 +132,7 @@ def sample(model: EmbeddedModel, n_samples: int, sampler="default", *, n_steps: 
         num_atoms = draw_num_atoms(seed, indices)
     num_atoms = np.asarray(num_atoms, dtype=np.int64)
     if len(num_atoms) != n_samples:
-        raise ValueError("num_atoms must have one entry per molecule")
+        raise InputValueError(f"num_atoms must have one entry per molecule ({n_samples}), got {len(num_atoms)}")
     N = max(int(max_n_nodes), int(num_atoms.max()) if n_samples else 0)
     positions = np.zeros((n_samples, N, 3), dtype=np.float32)
     atom_types = np.zeros((n_samples, N), dtype=np.int64)

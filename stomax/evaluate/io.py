@@ -273,7 +273,7 @@ def write_npz(path, positions, atom_types, node_mask, charges=None, per_molecule
     for key, v in (per_molecule or {}).items():
         v = np.asarray(_to_numpy(v))
         if v.shape != P.shape[:1] or key in out:
-            raise ValueError(f"per-molecule array {key!r} must be ({P.shape[0]},), got {v.shape}")
+            raise InputValueError(f"per-molecule array {key!r} must be ({P.shape[0]},), got {v.shape}")
         out[key] = v
     path = os.fspath(path)
     if not path.endswith(".npz"):
