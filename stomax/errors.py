@@ -1,4 +1,5 @@
 """Exceptions and warnings stomax raises.  Each message names the bad value and the fix."""
+import difflib
 
 
 class StomaxError(Exception):
@@ -40,3 +41,24 @@ class OutputError(StomaxError, OSError):
 class InputFileError(StomaxError, ValueError):
     """An input file (molecules, reference SMILES, plugin) cannot be used as given; the message
     names the file and what is wrong with it."""
+
+
+class MissingInputError(InputFileError, FileNotFoundError):
+    """An input file or folder the user named does not exist."""
+
+
+class InputValueError(StomaxError, ValueError):
+    """A value passed to stomax (an array's shape or dtype, a dataset, protocol or split name,
+    an option) is not one it accepts; the message names the value and what is accepted."""
+
+
+class NotSupportedError(AdapterError, NotImplementedError):
+    """An adapter does not implement what was asked of it (loading for `stomax bench`,
+    sampling, a hook)."""
+
+
+def did_you_mean(names, accepted) -> str:
+    """`` (did you mean 'temperature'?)`` for misspelt parameter names, else ``""``."""
+    accepted = list(accepted)
+    hits = [m[0] for n in names for m in [difflib.get_close_matches(n, accepted, n=1)] if m]
+    return f" (did you mean {', '.join(repr(h) for h in dict.fromkeys(hits))}?)" if hits else ""

@@ -4,7 +4,7 @@ from __future__ import annotations
 import math
 from typing import Any, Iterable
 
-from .errors import SamplerValueError
+from .errors import SamplerValueError, did_you_mean
 
 
 def parse_value(text: str) -> Any:
@@ -63,6 +63,8 @@ def split_sampler_params(sampler_name: str, params: dict, adapter=None) -> tuple
     if unknown:
         known = sorted(sampler_keys) + sorted(option_keys)
         raise SamplerValueError(f"unknown parameter(s) {', '.join(unknown)} for sampler {sampler_name!r}"
-                                f"{' with adapter ' + repr(adapter.name) if adapter else ''}; "
+                                f"{' with adapter ' + repr(adapter.name) if adapter else ''}"
+                                f"{did_you_mean(unknown, known)}; "
                                 f"known: {', '.join(known)}")
     return s_params, options
+

@@ -39,7 +39,7 @@ def computed_nfe(adapter_name: str, cell: Cell) -> int | None:
     if cell.steps is None:
         return None
     try:
-        sampler = cell.build_sampler(None)
+        sampler = cell.build_sampler()
     except StomaxError:
         return None
     try:

@@ -1,7 +1,6 @@
 """The embedded model object and the loader for the packaged weights."""
 from __future__ import annotations
 
-import hashlib
 import json
 from importlib import resources
 
@@ -11,6 +10,8 @@ from torch import nn
 from .layout import ATOM_DECODER, QM9_N_NODES  # noqa: F401 - part of this module's public names
 from .model import EGNNDynamics, count_parameters
 from .schedule import Schedule
+from .._io import sha256_bytes
+from ..errors import InputValueError
 
 __all__ = ["EmbeddedModel", "load_embedded", "weights_path", "QM9_N_NODES", "ATOM_DECODER"]
 
@@ -81,7 +82,7 @@ def load_embedded(device: str = "cpu", path=None, autocast: str | None = None) -
     """The trained embedded default model from the packaged EMA weights (weights_only load).
     ``autocast="bf16"`` sets :attr:`EmbeddedModel.autocast_dtype` (bfloat16 network calls)."""
     if autocast not in (None, "fp32", "bf16"):
-        raise ValueError(f"autocast must be None, 'fp32' or 'bf16', got {autocast!r}")
+        raise InputValueError(f"autocast must be None, 'fp32' or 'bf16', got {autocast!r}")
     if path is None:
         wp = weights_path()
         jp = weights_path(suffix=".json")
@@ -112,7 +113,7 @@ def load_embedded(device: str = "cpu", path=None, autocast: str | None = None) -
     for p_ in net.parameters():
         p_.requires_grad_(False)
     info.setdefault("n_params", count_parameters(net))
-    info["checkpoint_sha256"] = hashlib.sha256(data).hexdigest()
+    info["checkpoint_sha256"] = sha256_bytes(data)
     model = EmbeddedModel(net, Schedule(info.get("T", 1000)), info)
     if autocast == "bf16":
         model.autocast_dtype = torch.bfloat16
