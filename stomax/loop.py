@@ -33,7 +33,8 @@ from .errors import AdapterError, NonFiniteError, SamplerValueError
 from .family import all_finite, finite_flag
 from .noise import as_mask, remove_mean
 from .plugins import hooks
-from .samplers import Coefficients, Sampler, StepOutput
+from .contract import Coefficients, Prediction, StepOutput, StepState
+from .samplers import Sampler
 
 __all__ = ["Prediction", "StepState", "Chain", "ChainState", "Record", "StepInfo", "masked_projection",
            "step", "sample", "validate", "eps_from_x0", "to_host", "CHECK_EVERY", "KEEP_RECORDS"]
@@ -43,27 +44,6 @@ KEEP_RECORDS = 3
 
 #: default number of steps between two reads of a chain's finiteness flag
 CHECK_EVERY = 50
-
-
-@dataclass(frozen=True)
-class Prediction:
-    """What ``predict_eps`` returns where a bare ``eps_hat`` tensor is not enough: the clean
-    prediction ``x0`` (BFNs predict it; ``eps`` is then derived), and ``aux`` -- anything else
-    the network predicted that the caller keeps (UniGEM's atom-type head)."""
-
-    eps: torch.Tensor | None = None
-    x0: torch.Tensor | None = None
-    aux: Any = None
-
-
-@dataclass(frozen=True)
-class StepState:
-    """What a ``step`` hook sees of the current sample (``t``, ``s``: model times)."""
-
-    x_t: torch.Tensor
-    x0_hat: torch.Tensor | None = None
-    t: Any = None
-    s: Any = None
 
 
 @dataclass(frozen=True)

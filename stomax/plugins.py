@@ -92,9 +92,8 @@ def register_object(pm: pluggy.PluginManager, obj: Any, name: str) -> None:
                            f"stomax_adapters") from None
 
 
-#: pyproject.toml's ``[project.entry-points."stomax.samplers"] samplers = "stomax.samplers"``
-_BUILTIN_SAMPLERS = metadata.EntryPoint("samplers", "stomax.samplers", hookspecs.SAMPLER_GROUP)
-_BUILTIN_SOLVERS = metadata.EntryPoint("solvers", "stomax.solvers", hookspecs.SAMPLER_GROUP)
+#: pyproject.toml's ``[project.entry-points."stomax.samplers"] samplers = "stomax.builtin"``
+_BUILTIN_SAMPLERS = metadata.EntryPoint("samplers", "stomax.builtin", hookspecs.SAMPLER_GROUP)
 
 
 def _load_group(pm: pluggy.PluginManager, group: str) -> None:
@@ -134,13 +133,12 @@ def get_plugin_manager(*groups: str, reload: bool = False) -> pluggy.PluginManag
             _LOADED.add(group)
             _load_group(pm, group)
             if group == hookspecs.SAMPLER_GROUP:
-                # a source tree that was never pip-installed still has the built-in samplers and
-                # solvers: the entry points pyproject.toml declares, loaded the same way (the registry
-                # imports no plugin module itself, so the sampler types may use the registry)
-                for name, entry in (("samplers", _BUILTIN_SAMPLERS), ("solvers", _BUILTIN_SOLVERS)):
-                    builtin = entry.load()
-                    if not pm.is_registered(builtin):
-                        register_object(pm, builtin, name)
+                # a source tree that was never pip-installed still has the built-in samplers: the
+                # entry point pyproject.toml declares, loaded the same way (the registry imports no
+                # plugin module itself, so the sampler types may use the registry)
+                builtin = _BUILTIN_SAMPLERS.load()
+                if not pm.is_registered(builtin):
+                    register_object(pm, builtin, "samplers")
             _load_env_plugins(pm)
         return pm
 

@@ -1,59 +1,25 @@
-"""Sampler objects and the built-in sampler plugin (``default``, ``markov``, ``ddim``, ``stomax``,
-``interp``).  The math itself lives in :mod:`stomax.family`.
+"""Sampler objects and their factories (``default``, ``markov``, ``ddim``, ``stomax``, ``interp``).
+The math itself lives in :mod:`stomax.family`, the types the hooks exchange in
+:mod:`stomax.contract`, the hook implementations in :mod:`stomax.builtin`.
 
 A :class:`Sampler` is pure: a mean rule (gamma), a variance rule and a temperature, with a
 config that round-trips (``Sampler.from_config(s.config()) == s``).  Where the noise comes from
 (the global torch RNG in upstream order, or per-molecule generators) is an argument of the loop
 (:mod:`stomax.loop`), of :func:`stomax.use` and of ``sample_molecules``, never of the sampler.
 
-The built-ins register through the entry-point group ``stomax.samplers`` exactly like a
-third-party sampler package would: this module is a pluggy plugin (see :mod:`stomax.hookspecs`).
 """
 from __future__ import annotations
 
 import math
 import numbers
 import warnings
-from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
 import torch
 
 from . import family
+from .contract import Coefficients, SamplerSpec, StepOutput  # noqa: F401 - part of this module's names
 from .errors import NonFiniteError, SamplerValueError, StomaxWarning
-from .hookspecs import hookimpl
-
-
-@dataclass(frozen=True)
-class Coefficients:
-    """Schedule values of one step from ``t`` to the less noisy ``s``."""
-
-    mu_t: Any
-    sigma_t: Any
-    mu_s: Any
-    sigma_s: Any
-
-
-@dataclass(frozen=True)
-class StepOutput:
-    """What one reverse step returns (the ``step`` hook): the new sample ``x_s`` and the clean
-    prediction ``x0_hat`` it was built from (diffusers' ``prev_sample`` / ``pred_original_sample``)."""
-
-    x_s: torch.Tensor
-    x0_hat: torch.Tensor
-    #: the state the step actually started from, where the step corrected its input (SA-Solver's
-    #: corrector); ``None``: the input itself
-    x_t: torch.Tensor | None = None
-
-
-@dataclass(frozen=True)
-class SamplerSpec:
-    """What a sampler plugin declares: a name, a one-line summary, its parameters and a factory."""
-
-    name: str
-    summary: str
-    factory: Callable[..., "Sampler"]
-    params: Mapping[str, str] = field(default_factory=dict)  # name -> "description (default)"
 
 
 def _tensor_arg(name: str, value):
@@ -356,21 +322,3 @@ BUILTIN_SPECS = [
                  "p_double_prime": "in [0,1]: 1 = Markov, 0 = DDIM", **_COMMON,
                  "allow_biased": "permit p_prime=0 with var=posterior (False)"}),
 ]
-
-
-# ------------------------------------------------------------------------ plugin hooks
-
-@hookimpl
-def stomax_samplers():
-    return list(BUILTIN_SPECS)
-
-
-@hookimpl(trylast=True)
-def step(state, eps_hat, coeffs, noise, sampler, history):
-    """Built-in update: any :class:`Sampler` (or :class:`ChannelSplit` of them) steps with its
-    own family formula (unchecked, without a host read, in a validated chain)."""
-    if not isinstance(sampler, (Sampler, ChannelSplit)):
-        return None
-    return sampler.step_output(state.x_t, eps_hat, coeffs.mu_t, coeffs.sigma_t, coeffs.mu_s,
-                               coeffs.sigma_s, noise, x0_hat=state.x0_hat, t=state.t, s=state.s,
-                               validate=not (history is not None and history.validated))

@@ -1,4 +1,5 @@
-"""Few-step solvers as sampler plugins: DPM-Solver++(2M), its SDE form, SA-Solver and Heun.
+"""Few-step solvers: DPM-Solver++(2M), its SDE form, SA-Solver and Heun (registered with the
+built-in samplers, :mod:`stomax.builtin`).
 
 Every solver is written in ``(mu_t, sigma_t)`` form from the ``schedule`` hook, with the log
 signal-to-noise ratio ``lambda = log(mu / sigma)`` and ``h = lambda_s - lambda_t`` for a step
@@ -46,7 +47,6 @@ import torch
 
 from . import family
 from .errors import SamplerValueError
-from .hookspecs import hookimpl
 from .noise import to_device
 from .samplers import Sampler, SamplerSpec, StepOutput
 
@@ -321,17 +321,3 @@ def steps_for_nfe(sampler, nfe: int, final_calls: int = 1) -> int:
         raise SamplerValueError(f"{getattr(sampler, 'label', lambda: sampler)()} needs "
                                 f"{nfe_of(sampler, 1, final_calls)} network calls for one step; got a budget of {nfe}")
     return n
-
-
-# ------------------------------------------------------------------------ plugin hooks
-
-@hookimpl
-def stomax_samplers():
-    return list(SPECS)
-
-
-@hookimpl
-def step(state, eps_hat, coeffs, noise, sampler, history, denoise) -> Any:
-    if not isinstance(sampler, Solver):
-        return None
-    return sampler.solve(state, eps_hat, coeffs, noise, history, denoise)

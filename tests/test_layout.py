@@ -214,3 +214,22 @@ def test_error_classes_keep_the_builtin_base_callers_catch():
 
     with pytest.raises(errors.InputValueError, match="unknown dataset"):
         evaluate(torch.zeros(1, 2, 3).numpy(), [[0, 0]], dataset="qm99")
+
+
+def test_hookspecs_are_annotated_and_samplers_split_by_role():
+    """The three hooks carry type annotations (pytest's hookspecs are the model) and say that a
+    BFN adapter returns x0 from predict_eps; samplers.py holds samplers and factories only: the
+    contract types live in contract.py, the hook implementations in builtin.py."""
+    import inspect
+
+    from stomax import builtin, contract, hookspecs, samplers
+
+    for name in ("predict_eps", "schedule", "step"):
+        sig = inspect.signature(getattr(hookspecs, name))
+        assert sig.return_annotation is not inspect.Signature.empty, name
+        assert all(p.annotation is not inspect.Parameter.empty for p in sig.parameters.values()), name
+    assert "BFN" in hookspecs.predict_eps.__doc__ and "x0" in hookspecs.predict_eps.__doc__
+    src = inspect.getsource(samplers)
+    assert "hookimpl" not in src and "class Coefficients" not in src and "class StepOutput" not in src
+    assert all(hasattr(contract, n) for n in ("Coefficients", "StepOutput", "SamplerSpec", "Prediction", "StepState"))
+    assert hasattr(builtin.step, "stomax_impl") and hasattr(builtin.stomax_samplers, "stomax_impl")

@@ -14,9 +14,11 @@ from stomax.samplers import Coefficients, Sampler, SamplerSpec, StepOutput
 
 def test_builtins_are_registered_through_the_entry_point_group():
     eps = {ep.name: ep.value for ep in metadata.entry_points(group="stomax.samplers")}
-    assert eps.get("samplers") == "stomax.samplers"
+    assert eps.get("samplers") == "stomax.builtin"
     pm = plugins.get_plugin_manager()
-    assert pm.get_plugin("samplers") is stomax.samplers
+    import stomax.builtin
+
+    assert pm.get_plugin("samplers") is stomax.builtin
     assert {"default", "markov", "ddim", "stomax", "interp"} <= set(plugins.sampler_specs())
 
 
