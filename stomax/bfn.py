@@ -42,7 +42,7 @@ from typing import Callable, Sequence
 import torch
 
 from stomax.errors import SamplerValueError, StomaxWarning
-from stomax.grid import check_snr_increasing, check_spacing, spaced_times
+from stomax.grid import check_snr_increasing, check_spacing, resolve_spacing, spaced_times
 from stomax.samplers import Coefficients, Sampler, make_markov
 
 #: adapter options shared by the BFN adapters (``use(..., options={...})`` / ``--param``)
@@ -53,8 +53,9 @@ BFN_OPTIONS = {
     "clamp_sender": "clamp the coordinate sender sample to +-10 as native does (default: only for "
                     "sampler 'default')",
     "grid": "explicit BFN time grid 0 = t_0 < ... < t_n = 1 (default: uniform, sample_steps steps)",
-    "spacing": "how sample_steps steps are spread: uniform (default), logsnr or karras in the coordinates' "
-               "lambda = log(mu/sigma); the first step out of the prior (lambda = -inf) stays [0, 1/n]",
+    "spacing": "how sample_steps steps are spread: uniform, logsnr or karras in the coordinates' lambda = "
+               "log(mu/sigma) (the first step out of the prior, lambda = -inf, stays [0, 1/n]); default auto: "
+               "the sampler's own (uniform for the family, logsnr for the few-step solvers)",
 }
 
 FIRST_STEP_CHOICES = ("posterior", "family")
@@ -69,8 +70,7 @@ def check_options(options: dict) -> dict:
         raise SamplerValueError(f"option clamp_sender must be true or false, got {options['clamp_sender']!r}")
     if options.get("grid") is not None:
         check_bfn_grid(options["grid"], ())
-    if options.get("spacing", "uniform") != "uniform":
-        check_spacing(options["spacing"])
+    check_spacing(options.get("spacing"))
     return options
 #: native BFN code clamps input means (and the coordinate sender sample) to +-CLAMP
 CLAMP = 10.0
@@ -149,13 +149,13 @@ def check_bfn_grid(grid: Sequence[float], sigma1s: Sequence[float]) -> list[floa
     return g
 
 
-def bfn_grid(options: dict, sample_steps: int, sigma1s: Sequence[float]) -> list[float]:
+def bfn_grid(options: dict, sample_steps: int, sigma1s: Sequence[float], sampler=None) -> list[float]:
     """The grid of a patched BFN loop: option ``grid``, else ``sample_steps`` steps spread by
     option ``spacing`` (uniform; logsnr / karras in the coordinates' lambda after a first
     step ``[0, 1/n]`` out of the prior, where lambda is -inf)."""
     if options.get("grid") is not None:
         return check_bfn_grid(options["grid"], sigma1s)
-    spacing = options.get("spacing", "uniform")
+    spacing = resolve_spacing(options.get("spacing"), sampler)
     if spacing == "uniform" or int(sample_steps) < 2:
         return uniform_grid(sample_steps)
     n, s1 = int(sample_steps), float(sigma1s[0])

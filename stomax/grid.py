@@ -79,8 +79,20 @@ KARRAS_RHO = 7.0
 
 
 def check_spacing(spacing) -> str:
+    """A spacing name; ``auto`` (or None) is the sampler's own (:func:`resolve_spacing`)."""
+    if spacing is None or spacing == "auto":
+        return "auto"
     if spacing not in SPACINGS:
-        raise SamplerValueError(f"spacing must be one of {', '.join(SPACINGS)}, got {spacing!r}")
+        raise SamplerValueError(f"spacing must be one of {', '.join(SPACINGS)} or auto, got {spacing!r}")
+    return spacing
+
+
+def resolve_spacing(spacing, sampler) -> str:
+    """``spacing``, or for ``auto`` / None the sampler's ``default_spacing``: ``uniform`` for the
+    family (the model's native grid, strided), ``logsnr`` for the few-step solvers (measured:
+    README, "Few-step solvers")."""
+    if check_spacing(spacing) == "auto":
+        return getattr(sampler, "default_spacing", "uniform")
     return spacing
 
 
@@ -98,8 +110,7 @@ def spaced_lattice_grid(T: int, n_steps: int | None, spacing: str, lam) -> list[
     (k = 0..T, decreasing in k).  The points are the lattice points nearest the spacing's
     lambda targets, made distinct (a point already taken moves to the next free one on the way
     to the data), from ``T`` to ``0``."""
-    check_spacing(spacing)
-    if spacing == "uniform":
+    if check_spacing(spacing) in ("uniform", "auto"):
         return lattice_grid(T, n_steps)
     pts = lattice_grid(T, n_steps)  # checks n_steps against T
     n = len(pts) - 1
@@ -122,10 +133,9 @@ def spaced_times(n_steps: int, spacing: str, lam_of, t_first: float, t_last: flo
     """Model times ``[t_first, ..., t_last]`` (``n_steps`` steps) for a continuous schedule whose
     ``lam_of(t)`` is monotone between them, spread by ``spacing`` (uniform in t, logsnr, karras);
     the ends are kept exactly."""
-    check_spacing(spacing)
     n = int(n_steps)
     ts = np.linspace(t_first, t_last, n + 1)
-    if spacing == "uniform":
+    if check_spacing(spacing) in ("uniform", "auto"):
         return [float(v) for v in ts]
     fine = np.linspace(t_first, t_last, 20001)
     lam = np.array([lam_of(float(v)) for v in fine])

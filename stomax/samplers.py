@@ -43,6 +43,9 @@ class Sampler:
     loop's (:mod:`stomax.loop`).
     """
 
+    #: the step spacing an ``auto`` grid gets (the family: the model's own, uniform grid)
+    default_spacing = "uniform"
+
     def __init__(self, name: str, gamma_rule: Callable[..., torch.Tensor], *, mean: str,
                  var: str = "sde", temperature: float = 1.0, params: Mapping[str, Any] | None = None):
         if var not in family.VARIANCE_RULES:

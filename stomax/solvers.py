@@ -60,6 +60,8 @@ class Solver(Sampler):
     ``order`` and the higher-order update :meth:`solve`."""
 
     calls_per_step = 1
+    #: measured on the embedded model: logsnr beats uniform for every solver at 10-50 NFE
+    default_spacing = "logsnr"
 
     def __init__(self, name: str, gamma_rule, *, mean: str, var: str, params: dict, order: int,
                  temperature: float = 1.0):

@@ -37,7 +37,7 @@ import torch
 from stomax import loop
 from stomax.adapter import Adapter, LoadedModel, PatchPoint
 from stomax.errors import AdapterError, PatchError, SamplerValueError
-from stomax.grid import check_spacing, lattice_grid, spaced_lattice_grid
+from stomax.grid import check_spacing, lattice_grid, resolve_spacing, spaced_lattice_grid
 from stomax.buckets import buckets, unbucket
 from stomax.noise import PerMoleculeNoise, as_mask, draw_num_atoms
 
@@ -112,8 +112,9 @@ class EDMAdapter(Adapter):
     options = {
         "n_steps": "number of reverse steps K on the model's 1/T lattice (default T; K dividing T "
                    "gives the exact strided grid)",
-        "spacing": "how the n_steps lattice points are spread: uniform (default), logsnr (uniform in "
-                   "log(alpha/sigma)) or karras (rho = 7); distinct lattice points, T and 0 kept",
+        "spacing": "how the n_steps lattice points are spread: uniform, logsnr (uniform in log(alpha/sigma)) "
+                   "or karras (rho = 7); distinct lattice points, T and 0 kept; default auto: the sampler's "
+                   "own (uniform for the family, logsnr for the few-step solvers)",
         "bucket": "sample() runs the molecules of each atom count at their own size instead of padded "
                   "to the largest: true, false, or auto (default: true with rng='per_molecule', where "
                   "it changes nothing but round-off; false with rng='global', whose stream it would change)",
@@ -129,8 +130,7 @@ class EDMAdapter(Adapter):
         n = options.get("n_steps")
         if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
             raise SamplerValueError(f"option n_steps must be a whole number of steps >= 1, got {n!r}")
-        if options.get("spacing", "uniform") != "uniform":
-            check_spacing(options["spacing"])
+        check_spacing(options.get("spacing"))
         if options.get("bucket", "auto") not in (True, False, "auto"):
             raise SamplerValueError(f"option bucket must be true, false or auto, got {options['bucket']!r}")
         return options
@@ -262,7 +262,7 @@ class EDMAdapter(Adapter):
         grid) validated once, before the first network call (one host read)."""
         T = int(model.T)
         n_steps = ap.options.get("n_steps")
-        spacing = ap.options.get("spacing", "uniform")
+        spacing = resolve_spacing(ap.options.get("spacing"), ap.sampler)
         if spacing == "uniform":
             points = lattice_grid(T, None if n_steps is None else int(n_steps))
         else:
@@ -452,7 +452,7 @@ class EDMAdapter(Adapter):
 
     def sample_molecules(self, model, n_samples: int, sampler, *, n_steps: int | None = None,
                          seed: int = 0, first_index: int = 0, batch_size: int = 100,
-                         progress=None, rng: str = "per_molecule", bucket="auto", spacing: str = "uniform") -> dict:
+                         progress=None, rng: str = "per_molecule", bucket="auto", spacing: str = "auto") -> dict:
         """See :meth:`Adapter.sample_molecules`; ``bucket`` is the adapter option (each atom
         count at its own size; ``auto``: with per-molecule noise); ``spacing`` the option of that
         name (how ``n_steps`` lattice points are spread).  ``nfe`` in the result: network calls
@@ -466,7 +466,7 @@ class EDMAdapter(Adapter):
         pos, types, masks, charges = [], [], [], []
         targets = {conditional.target_key(p): [] for p in conditional.conditioning(args)}
         options = {"bucket": bucket, **({"n_steps": n_steps} if n_steps is not None else {}),
-                   **({"spacing": spacing} if spacing != "uniform" else {})}
+                   **({"spacing": spacing} if spacing != "auto" else {})}
         done = 0
         with stomax.use(model.module, sampler, rng=rng, seed=seed, options=options) as active:
             active.molecules_seen = first_index

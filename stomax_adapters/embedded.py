@@ -65,7 +65,7 @@ class EmbeddedAdapter(Adapter):
             "train_steps": info.get("steps"), "upstream_commit": None})
 
     def sample_molecules(self, model, n_samples, sampler, *, n_steps=None, seed=0, first_index=0,
-                         batch_size=100, progress=None, rng="per_molecule", spacing="uniform"):
+                         batch_size=100, progress=None, rng="per_molecule", spacing="auto"):
         from stomax.embedded.sample import sample
         return sample(self.module_of(model), n_samples, sampler, n_steps=n_steps, seed=seed,
                       first_index=first_index, batch_size=batch_size, progress=progress, spacing=spacing)

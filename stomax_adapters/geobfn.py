@@ -77,7 +77,7 @@ def geobfn_forward(model, active, n_nodes, edge_index, sample_steps=None, edge_a
     if segment_ids is None:
         segment_ids = torch.zeros(n_nodes, dtype=torch.long, device=device)
     grid = bfn.bfn_grid(options, model.sample_steps if sample_steps is None else sample_steps,
-                        (bfn.as_float(model.sigma1_coord), bfn.as_float(model.sigma1_charges)))
+                        (bfn.as_float(model.sigma1_coord), bfn.as_float(model.sigma1_charges)), sampler)
 
     n_mol = int(segment_ids.max()) + 1 if n_nodes else 0  # once per chain (the one read of the ids)
     project = bfn.segment_projection(model, segment_ids, n_mol)
@@ -273,7 +273,7 @@ class GeoBFNAdapter(Adapter):
 
     def sample_molecules(self, model, n_samples: int, sampler, *, n_steps=None, seed: int = 0,
                          first_index: int = 0, batch_size: int = 100, progress=None,
-                         rng: str = "per_molecule", spacing: str = "uniform") -> dict:
+                         rng: str = "per_molecule", spacing: str = "auto") -> dict:
         """Sample with GeoBFN's own ``forward`` patched with ``sampler`` (``spacing``: the
         option of that name).  Atom counts come from
         the config's ``n_node_histogram``, drawn per molecule from ``(seed, index)``; positions
@@ -297,7 +297,7 @@ class GeoBFNAdapter(Adapter):
         net = model.module
         if rng == "global":
             torch.manual_seed(seed)
-        options = {"spacing": spacing} if spacing != "uniform" else {}
+        options = {"spacing": spacing} if spacing != "auto" else {}
         with stomax.use(net, sampler, rng=rng, seed=seed, options=options) as active, torch.no_grad():
             for start in range(0, n_samples, batch_size):
                 sizes = [int(n) for n in counts[start:start + batch_size]]

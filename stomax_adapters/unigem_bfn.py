@@ -156,7 +156,8 @@ def unigem_bfn_loop(model, active, n_samples, n_nodes, node_mask, edge_mask, con
     if getattr(model, "bfn_str", False):
         raise PatchError("stomax unigem_bfn: the bfn_str variant (sample_bfn_str) is not supported")
     dev = node_mask.device
-    grid = bfn.bfn_grid(options, sample_steps, (bfn.as_float(model.sigma1_coord), bfn.as_float(model.sigma1_charges)))
+    grid = bfn.bfn_grid(options, sample_steps, (bfn.as_float(model.sigma1_coord), bfn.as_float(model.sigma1_charges)),
+                        sampler)
     # the layout of the real atoms, from one host copy of the mask (one read per chain)
     real = torch.nonzero(node_mask.reshape(node_mask.shape[0], -1).cpu() > 0.5)
     rows = (real[:, 0] * node_mask.shape[1] + real[:, 1]).to(dev)
@@ -246,7 +247,7 @@ def patch_points(adapter, target) -> list[PatchPoint]:
 
 def sample_molecules(adapter, model, n_samples: int, sampler, *, n_steps=None, seed: int = 0,
                      first_index: int = 0, batch_size: int = 100, progress=None,
-                     rng: str = "per_molecule", spacing: str = "uniform") -> dict:
+                     rng: str = "per_molecule", spacing: str = "auto") -> dict:
     """``UniGEMAdapter.sample_molecules`` for BFN models (``args.bfn_schedule``): calls the
     patched ``sample_bfn`` directly (all molecules of every batch are kept -- UniGEM's own BFN
     eval loop drops the last one of each batch).  Atom types: the head's final prediction
@@ -262,7 +263,7 @@ def sample_molecules(adapter, model, n_samples: int, sampler, *, n_steps=None, s
     pos, types, masks = [], [], []
     done = 0
     dev = next(model.module.parameters()).device
-    options = {"spacing": spacing} if spacing != "uniform" else {}
+    options = {"spacing": spacing} if spacing != "auto" else {}
     with stomax.use(model.module, sampler, rng=rng, seed=seed, options=options) as active:
         active.molecules_seen = first_index
         while done < n_samples:

@@ -244,7 +244,7 @@ def test_solvers_on_every_upstream(flavour, tmp_path, one_torch_thread):
     for name, kw in [("ddim", {}), ("sa_solver", {"order": 1, "tau": 0.0}), ("dpmpp_2m", {}),
                      ("dpmpp_2m_sde", {}), ("sa_solver", {}), ("heun", {})]:
         s = smp(name, **kw)
-        out = adapter.sample_molecules(model, 3, s, n_steps=n, seed=0, batch_size=3)
+        out = adapter.sample_molecules(model, 3, s, n_steps=n, seed=0, batch_size=3, spacing="uniform")
         assert np.isfinite(out["positions"]).all(), s.label()
         expect = nfe_of(s, n, adapter.final_calls)
         if flavour in ("geobfn", "unigem_bfn") and name == "heun":
@@ -256,6 +256,11 @@ def test_solvers_on_every_upstream(flavour, tmp_path, one_torch_thread):
     spaced = adapter.sample_molecules(model, 3, smp("dpmpp_2m"), n_steps=n, seed=0, batch_size=3, spacing="logsnr")
     assert np.isfinite(spaced["positions"]).all() and spaced["nfe"] == n + adapter.final_calls
     assert np.abs(spaced["positions"] - outs["dpmpp_2m"]).max() > 0
+    # a solver's own spacing (auto) is logsnr; the family's is the model's uniform grid
+    auto = adapter.sample_molecules(model, 3, smp("dpmpp_2m"), n_steps=n, seed=0, batch_size=3)
+    assert np.array_equal(auto["positions"], spaced["positions"])
+    auto = adapter.sample_molecules(model, 3, smp("ddim"), n_steps=n, seed=0, batch_size=3)
+    assert np.array_equal(auto["positions"], outs["ddim"])
 
 
 @pytest.mark.integration
@@ -286,7 +291,7 @@ def test_solver_through_the_patched_edm_sample_equals_the_loop(tmp_path, one_tor
         return zs
 
     torch.manual_seed(0)
-    with torch.no_grad(), stomax.use(m, "dpmpp_2m", options={"n_steps": m.T // 4}):
+    with torch.no_grad(), stomax.use(m, "dpmpp_2m", options={"n_steps": m.T // 4, "spacing": "uniform"}):
         zs = upstream_loop()
     # outside upstream's sample() the steps are separate single steps (first order): not equal
     assert (zs - via_loop).abs().max() > 1e-5
@@ -294,7 +299,7 @@ def test_solver_through_the_patched_edm_sample_equals_the_loop(tmp_path, one_tor
     from stomax_adapters.edm import ADAPTER
 
     torch.manual_seed(0)
-    with torch.no_grad(), stomax.use(m, "dpmpp_2m", options={"n_steps": m.T // 4}) as ap:
+    with torch.no_grad(), stomax.use(m, "dpmpp_2m", options={"n_steps": m.T // 4, "spacing": "uniform"}) as ap:
         with ADAPTER._running(m, ap):  # what the patched sample() wraps around upstream's loop
             zs = upstream_loop()
     assert (zs - via_loop).abs().max() < 1e-5

@@ -106,7 +106,7 @@ def _sample_batch(model: torch.nn.Module, n: int, indices, grid, sampler, seed, 
 
 
 def sample(model: torch.nn.Module, n_samples: int, sampler="default", *, n_steps: int | None = None,
-           grid=None, spacing: str = "uniform", seed: int = 0, first_index: int = 0, batch_size: int = 100,
+           grid=None, spacing: str = "auto", seed: int = 0, first_index: int = 0, batch_size: int = 100,
            num_atoms: Sequence[int] | None = None, max_n_nodes: int = MAX_N_NODES,
            progress: Callable[[int], None] | None = None) -> dict:
     """Sample ``n_samples`` molecules; molecule ``k`` is global molecule ``first_index + k``.
@@ -118,7 +118,7 @@ def sample(model: torch.nn.Module, n_samples: int, sampler="default", *, n_steps
     (H, C, N, O, F = 0..4), ``node_mask`` (M, N) bool, ``charges`` (M, N) int64 (decoded charge
     channel), ``num_atoms`` (M,), and ``nfe``: the network calls of one chain (its steps and the
     t = 0 decode).  ``spacing``: how ``n_steps`` lattice points are spread (``uniform``,
-    ``logsnr``, ``karras``; :func:`stomax.grid.spaced_lattice_grid`).  ``progress(k)`` is called
+    ``logsnr``, ``karras``; :func:`stomax.grid.spaced_lattice_grid`; ``auto``: the sampler's own).  ``progress(k)`` is called
     with the number of molecules done.
     """
     sampler = _as_sampler(sampler)
@@ -126,7 +126,8 @@ def sample(model: torch.nn.Module, n_samples: int, sampler="default", *, n_steps
                                 or n_steps < 1):
         raise SamplerValueError(f"n_steps must be a whole number of steps >= 1 (or None for the "
                                 f"native {model.T}), got {n_steps!r}")
-    grid = make_grid(model.T, n_steps, grid, spacing, model.schedule)
+    from stomax.grid import resolve_spacing
+    grid = make_grid(model.T, n_steps, grid, resolve_spacing(spacing, sampler), model.schedule)
     indices = np.arange(first_index, first_index + n_samples, dtype=np.int64)
     if num_atoms is None:
         num_atoms = draw_num_atoms(seed, indices)
