@@ -70,10 +70,13 @@ def test_nfe_with_the_few_step_solvers(tmp_path):
     res = bench("--samplers", "default,stomax,dpmpp_2m,dpmpp_2m_sde,sa_solver,heun", "--nfe", "10,20",
                 "--n-samples", 3, "--out", out)
     got = {(r["label"], r["nfe_target"]): (r["steps"], r["nfe"]) for r in results(out)["rows"]}
-    one_call = ("default", "stomax", "dpmpp_2m", "dpmpp_2m_sde(eta=1.0)", "sa_solver(order=2,tau=1.0)")
+    # --spacing auto: the family on the model's uniform grid, the solvers on their logsnr one
+    one_call = ("default", "stomax", "dpmpp_2m[logsnr]", "dpmpp_2m_sde(eta=1.0)[logsnr]",
+                "sa_solver(order=2,tau=1.0)[logsnr]")
     assert got == {**{(lab, n): (n - 1, n) for lab in one_call for n in (10, 20)},
-                   ("heun", 10): (5, 10), ("heun", 20): (10, 20)}  # 2 calls a step, Euler on the last
-    assert "| heun | 5 | 10 |" in res.output and "| sa_solver(order=2,tau=1.0) | 19 | 20 |" in res.output
+                   ("heun[logsnr]", 10): (5, 10), ("heun[logsnr]", 20): (10, 20)}  # 2 calls a step, Euler last
+    assert "| heun[logsnr] | 5 | 10 |" in res.output
+    assert "| sa_solver(order=2,tau=1.0)[logsnr] | 19 | 20 |" in res.output
     assert png_size(out / "nfe.png")[0] > 800
 
 
@@ -91,7 +94,7 @@ def test_embedded_model_counts_its_network_calls_and_takes_the_spacing(tmp_path)
         assert res.exit_code == 0, res.output + repr(res.exception)
         return res
 
-    run(tmp_path / "nfe", "--samplers", "dpmpp_2m,heun", "--nfe", 6)
+    run(tmp_path / "nfe", "--samplers", "dpmpp_2m,heun", "--nfe", 6, "--spacing", "uniform")
     rows = {r["label"]: r for r in results(tmp_path / "nfe")["rows"]}
     assert (rows["dpmpp_2m"]["steps"], rows["heun"]["steps"]) == (5, 3)
     assert all(r["nfe"] == 6 and not r["nfe_computed"] for r in rows.values())
@@ -290,7 +293,7 @@ def test_spacing_list_and_inline_spacing(tmp_path):
     sdfs = sorted(p.name for p in (out / "molecules").glob("*.sdf"))
     assert sdfs == ["default.sdf", "default_logsnr.sdf", "stomax_karras.sdf"]
     for bad in ("linear", "uniform,cosine", ""):
-        with pytest.raises(BenchConfigError, match=re.escape("--spacing expects uniform | logsnr | karras")):
+        with pytest.raises(BenchConfigError, match=re.escape("--spacing expects uniform | logsnr | karras | auto")):
             parse_spacings(bad)
     res = bench("--samplers", "stomax(spacing=cosine)", "--out", tmp_path / "x", ok=False)
     assert res.exit_code != 0 and "'cosine'" in res.output

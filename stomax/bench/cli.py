@@ -9,7 +9,7 @@ import click
 
 from ..errors import StomaxError
 from .executors import RAY_TIMEOUT
-from .grid import DEFAULT_SPACING
+from .grid import AUTO_SPACING
 from .runner import (DEFAULT_BATCH_SIZE, DEFAULT_N_SAMPLES, DEFAULT_SAMPLERS, DEFAULT_STEPS,
                      MOLECULES_DRAWN, render_report, run_bench)
 
@@ -85,9 +85,10 @@ def given_command(ctx: click.Context) -> list[str]:
 @click.option("--nfe", default=None, metavar="N[,M...]",
               help="Instead of --steps: network calls per chain; each sampler gets the step count "
                    "that spends them (heun: about N/2 steps).  Draws OUT/nfe.png.")
-@click.option("--spacing", default=DEFAULT_SPACING, show_default=True, metavar="uniform|logsnr|karras",
-              help="Where a chain's time points lie (a comma list is a grid); a sampler given as "
-                   "'NAME(spacing=logsnr)' keeps its own.")
+@click.option("--spacing", default=AUTO_SPACING, show_default=True, metavar="auto|uniform|logsnr|karras",
+              help="Where a chain's time points lie (a comma list is a grid); auto: each sampler's "
+                   "own (uniform for the family, logsnr for the few-step solvers); a sampler given "
+                   "as 'NAME(spacing=karras)' keeps its own.")
 @click.option("--n-samples", type=click.IntRange(min=1), default=DEFAULT_N_SAMPLES, show_default=True,
               help="Molecules per seed and row.")
 @click.option("--seeds", default="0", show_default=True, help="Comma list or range A-B.")

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Iterable, Sequence
 
 from ..errors import SamplerValueError, did_you_mean
-from ..grid import SPACINGS
+from ..grid import SPACINGS, resolve_spacing
 from ..params import parse_value
 
 #: groups of parameters that are alternative axes of one sampler (joined, not multiplied)
@@ -32,6 +32,8 @@ EXCLUSIVE_AXES: tuple[tuple[str, ...], ...] = (("p_prime", "p_double_prime"),)
 RESERVED_PARAMS = ("rng", "seed")
 #: the spacing of a cell that does not ask for one (the models' own grid)
 DEFAULT_SPACING = "uniform"
+#: ``--spacing auto`` (the default): each sampler's own (:func:`stomax.grid.resolve_spacing`)
+AUTO_SPACING = "auto"
 
 
 class BenchConfigError(SamplerValueError):
@@ -160,13 +162,13 @@ def parse_steps(text: str | int | Sequence | None) -> list[int | None]:
 
 
 def parse_spacings(text: str | Sequence[str] | None) -> list[str]:
-    """``"uniform,logsnr"`` -> ["uniform", "logsnr"]; None -> ["uniform"]."""
+    """``"uniform,logsnr"`` -> ["uniform", "logsnr"]; None -> ["auto"]."""
     if text is None:
-        return [DEFAULT_SPACING]
+        return [AUTO_SPACING]
     parts = split_top(text) if isinstance(text, str) else [str(t).strip() for t in text]
-    bad = [p for p in parts if p.lower() not in SPACINGS]
+    bad = [p for p in parts if p.lower() not in (*SPACINGS, AUTO_SPACING)]
     if bad or not parts:
-        raise BenchConfigError(f"--spacing expects {' | '.join(SPACINGS)} (or a comma list of them), "
+        raise BenchConfigError(f"--spacing expects {' | '.join(SPACINGS)} | {AUTO_SPACING} (or a comma list), "
                                f"got {', '.join(map(repr, bad)) or 'nothing'}")
     return list(dict.fromkeys(p.lower() for p in parts))
 
@@ -283,10 +285,11 @@ def _axes_for(name: str, spec_params: Iterable[str] | None,
 
 
 def expand(samplers: Sequence[tuple[str, dict]], sweeps: Sequence[tuple[str, list[Any]]],
-           steps: Sequence[int | None], spacings: Sequence[str] = (DEFAULT_SPACING,)) -> list[Cell]:
+           steps: Sequence[int | None], spacings: Sequence[str] = (AUTO_SPACING,)) -> list[Cell]:
     """Every cell of the grid, in a stable order (samplers as given, then params, then steps,
     then spacings).  A sampler given as ``NAME(spacing=S)`` has spacing ``S`` whatever
-    ``spacings`` says.
+    ``spacings`` says; ``auto`` becomes the sampler's own spacing (so a cell's key names the
+    grid it samples: the family's ``uniform`` keeps the keys of runs from before spacings).
 
     Each sampler is built once here so a bad name or value fails before anything runs.
     """
@@ -329,6 +332,8 @@ def expand(samplers: Sequence[tuple[str, dict]], sweeps: Sequence[tuple[str, lis
             c.build_sampler()
         except Exception as exc:  # noqa: BLE001 - re-raised with the cell named
             raise BenchConfigError(f"cell {c.sampler}{c.params or ''}: {exc}") from exc
+        if c.spacing == AUTO_SPACING:
+            c = replace(c, spacing=resolve_spacing(AUTO_SPACING, c.build_sampler()))
         if c.key() not in seen:
             seen.add(c.key())
             out.append(c)

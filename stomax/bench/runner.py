@@ -16,7 +16,7 @@ from .evaluation import classifier_lower_bound, training_sample_row
 from .evaluation import evaluate_cell
 from .executors import (EXECUTORS, RAY_TIMEOUT, BenchRayError, RayFailure, default_workers, import_ray,
                         ray_session, run_local, run_ray)
-from .grid import (DEFAULT_SPACING, BenchConfigError, cells_for_nfe, expand, parse_nfe, parse_param,
+from .grid import (AUTO_SPACING, BenchConfigError, cells_for_nfe, expand, parse_nfe, parse_param,
                    parse_samplers, parse_seeds, parse_spacings, parse_steps)
 from .plan import DEFAULT_SHARD_SIZE, BenchPlan, parse_model, plan_from_record, unique_labels
 from .plots import draw_interpolation, draw_nfe
@@ -68,7 +68,7 @@ def checkout_for(model: str, checkout) -> str | None:
 def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequence[str] | None = None,
               samplers: str | Sequence[str] = DEFAULT_SAMPLERS, params: Sequence[str] = (),
               steps: str | Sequence | None = None, nfe: str | Sequence[int] | None = None,
-              spacing: str | Sequence[str] = DEFAULT_SPACING, n_samples: int = DEFAULT_N_SAMPLES,
+              spacing: str | Sequence[str] = AUTO_SPACING, n_samples: int = DEFAULT_N_SAMPLES,
               seeds: str | Sequence[int] = "0", batch_size: int = DEFAULT_BATCH_SIZE,
               shard_size: int | None = None, out: str | Path | None = None,
               dataset: str | None = None, protocol: str = "edm", executor: str = "local",
@@ -88,8 +88,9 @@ def run_bench(*, model: str | Sequence[str] = "embedded", checkout: str | Sequen
     when Ray fails under it.  ``workers``: worker processes of the local executor (0 or None:
     one per core available, one on a GPU); the samples do not depend on it.
     ``steps`` (default: the model's native grid) and ``nfe`` (network calls per chain, each
-    sampler at the step count that spends them) are exclusive; ``spacing``: uniform, logsnr or
-    karras (or a comma list of them)."""
+    sampler at the step count that spends them) are exclusive; ``spacing``: uniform, logsnr,
+    karras or auto (each sampler's own: uniform for the family, logsnr for the solvers), or a
+    comma list of them."""
     if executor not in EXECUTORS:
         raise BenchConfigError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     if batch_size < 1:
