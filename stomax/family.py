@@ -53,6 +53,7 @@ later in one go (:func:`stomax.loop.validate`, once per chain before the first n
 """
 from __future__ import annotations
 
+import math
 from typing import Callable, Union
 
 import torch
@@ -206,6 +207,19 @@ VARIANCE_RULES: dict[str, Callable[..., torch.Tensor]] = {
 
 
 # ------------------------------------------------------------------------------- checks
+
+def check_nonnegative(name: str, value) -> float:
+    """``value`` as a finite float >= 0, or one error naming ``name``."""
+    if isinstance(value, bool):
+        raise SamplerValueError(f"{name} must be a number >= 0, got {value!r}")
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise SamplerValueError(f"{name} must be a number >= 0, got {value!r}") from None
+    if not (math.isfinite(v) and v >= 0):
+        raise SamplerValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    return v
+
 
 def check_unit_interval(name: str, value: float) -> None:
     try:

@@ -10,7 +10,6 @@ config that round-trips (``Sampler.from_config(s.config()) == s``).  Where the n
 """
 from __future__ import annotations
 
-import math
 import numbers
 import warnings
 from typing import Any, Callable, Mapping
@@ -51,14 +50,7 @@ class Sampler:
         if var not in family.VARIANCE_RULES:
             raise SamplerValueError(
                 f"unknown variance rule var={var!r}; choose one of {sorted(family.VARIANCE_RULES)}")
-        if isinstance(temperature, bool):
-            raise SamplerValueError(f"temperature must be a number >= 0, got {temperature!r}")
-        try:
-            temperature = float(temperature)
-        except (TypeError, ValueError):
-            raise SamplerValueError(f"temperature must be a number >= 0, got {temperature!r}") from None
-        if not (math.isfinite(temperature) and temperature >= 0):
-            raise SamplerValueError(f"temperature must be finite and >= 0, got {temperature!r}")
+        temperature = family.check_nonnegative("temperature", temperature)
         self.name = name
         self.mean = mean
         self.var = var

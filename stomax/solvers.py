@@ -260,30 +260,18 @@ class Heun(Solver):
 
 # --------------------------------------------------------------------------- factories
 
-def _check_float(name: str, value, low: float = 0.0) -> float:
-    if isinstance(value, bool):
-        raise SamplerValueError(f"{name} must be a number >= {low:g}, got {value!r}")
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise SamplerValueError(f"{name} must be a number >= {low:g}, got {value!r}") from None
-    if not (math.isfinite(v) and v >= low):
-        raise SamplerValueError(f"{name} must be a finite number >= {low:g}, got {value!r}")
-    return v
-
-
 def make_dpmpp_2m(*, temperature: float = 1.0) -> Solver:
     return DPMSolverPP2M("dpmpp_2m", 0.0, temperature)
 
 
 def make_dpmpp_2m_sde(*, eta: float = 1.0, temperature: float = 1.0) -> Solver:
-    return DPMSolverPP2M("dpmpp_2m_sde", _check_float("eta", eta), temperature)
+    return DPMSolverPP2M("dpmpp_2m_sde", family.check_nonnegative("eta", eta), temperature)
 
 
 def make_sa_solver(*, order: int = 2, tau: float = 1.0, temperature: float = 1.0) -> Solver:
     if isinstance(order, bool) or order not in (1, 2, 3):
         raise SamplerValueError(f"sa_solver order must be 1, 2 or 3, got {order!r}")
-    return SASolver(int(order), _check_float("tau", tau), temperature)
+    return SASolver(int(order), family.check_nonnegative("tau", tau), temperature)
 
 
 def make_heun(*, temperature: float = 1.0) -> Solver:
