@@ -150,7 +150,9 @@ def test_png_draws_a_molecule_whose_highlight_rdkit_cannot_draw(tmp_path):
 
 def test_png_of_undrawable_molecules_gives_empty_cells_with_reasons(tmp_path):
     """Atoms on top of each other (what a diverged sampler gives) make RDKit's drawer raise
-    'Cannot normalize a zero length vector'; those molecules get an empty cell and the rest is drawn."""
+    'Cannot normalize a zero length vector' when it highlights them; those molecules are drawn
+    without the highlight (an empty cell with the reason where even that fails), the rest as usual,
+    and the PNG is always written."""
     import warnings
 
     rng = np.random.default_rng(0)
@@ -161,7 +163,7 @@ def test_png_of_undrawable_molecules_gives_empty_cells_with_reasons(tmp_path):
         warnings.simplefilter("ignore")
         rep = evaluate(P, T, M)
     path = tmp_path / "grid.png"
-    assert write_png(path, rep, P, T, M) == 4
+    assert write_png(path, rep, P, T, M) == 6
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["grid.png"]  # no temporary left behind
 

@@ -333,7 +333,9 @@ def expand(samplers: Sequence[tuple[str, dict]], sweeps: Sequence[tuple[str, lis
         except Exception as exc:  # noqa: BLE001 - re-raised with the cell named
             raise BenchConfigError(f"cell {c.sampler}{c.params or ''}: {exc}") from exc
         if c.spacing == AUTO_SPACING:
-            c = replace(c, spacing=resolve_spacing(AUTO_SPACING, c.build_sampler()))
+            built = c.build_sampler()
+            c = replace(c, spacing=resolve_spacing(AUTO_SPACING, built))
+            c.__dict__["_sampler"] = built  # the same sampler: still built once per cell
         if c.key() not in seen:
             seen.add(c.key())
             out.append(c)
