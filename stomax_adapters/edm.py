@@ -263,16 +263,18 @@ class EDMAdapter(Adapter):
         T = int(model.T)
         n_steps = ap.options.get("n_steps")
         spacing = resolve_spacing(ap.options.get("spacing"), ap.sampler)
-        table = self.host_schedule(model, [k / T for k in range(T + 1)])  # the lattice, copied once
         if spacing == "uniform":
             points = lattice_grid(T, None if n_steps is None else int(n_steps))
-        else:
+            host = self.host_schedule(model, [p / T for p in points])
+        else:  # the whole lattice, copied once: its lambda places the points
+            table = self.host_schedule(model, [k / T for k in range(T + 1)])
             lam = [float(np.log(mu) - np.log(sigma)) for mu, sigma in table]
             points = spaced_lattice_grid(T, None if n_steps is None else int(n_steps), spacing, lam)
+            host = [table[p] for p in points]
         grid = [p / T for p in points]
         state = loop.ChainState(grid, check_every=ap.options.get("check_every", loop.CHECK_EVERY))
         chain = loop.Chain(model, ap.sampler, noise=None)
-        state.host = [table[p] for p in points]
+        state.host = host
         state.validated = loop.validate(chain, grid, state.host)
         return _Run(state, {p: i for i, p in enumerate(points)})
 
