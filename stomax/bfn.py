@@ -53,6 +53,8 @@ BFN_OPTIONS = {
     "clamp_sender": "clamp the coordinate sender sample to +-10 as native does (default: only for "
                     "sampler 'default')",
     "grid": "explicit BFN time grid 0 = t_0 < ... < t_n = 1 (default: uniform, sample_steps steps)",
+    "check_every": "steps between two reads of the chain's finiteness flag (default 50; the last step is "
+                   "always checked)",
     "spacing": "how sample_steps steps are spread: uniform, logsnr or karras in the coordinates' lambda = "
                "log(mu/sigma) (the first step out of the prior, lambda = -inf, stays [0, 1/n]); default auto: "
                "the sampler's own (uniform for the family, logsnr for the few-step solvers)",
@@ -71,6 +73,9 @@ def check_options(options: dict) -> dict:
     if options.get("grid") is not None:
         check_bfn_grid(options["grid"], ())
     check_spacing(options.get("spacing"))
+    if "check_every" in options:
+        from stomax.loop import ChainState
+        ChainState(check_every=options["check_every"])  # refuses a bad value in one line
     return options
 #: native BFN code clamps input means (and the coordinate sender sample) to +-CLAMP
 CLAMP = 10.0

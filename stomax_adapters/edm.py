@@ -112,6 +112,8 @@ class EDMAdapter(Adapter):
     options = {
         "n_steps": "number of reverse steps K on the model's 1/T lattice (default T; K dividing T "
                    "gives the exact strided grid)",
+        "check_every": "steps between two reads of the chain's finiteness flag (default 50; the last step "
+                       "is always checked): a diverged chain stops within that many steps",
         "spacing": "how the n_steps lattice points are spread: uniform, logsnr (uniform in log(alpha/sigma)) "
                    "or karras (rho = 7); distinct lattice points, T and 0 kept; default auto: the sampler's "
                    "own (uniform for the family, logsnr for the few-step solvers)",
@@ -131,6 +133,8 @@ class EDMAdapter(Adapter):
         if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
             raise SamplerValueError(f"option n_steps must be a whole number of steps >= 1, got {n!r}")
         check_spacing(options.get("spacing"))
+        if "check_every" in options:
+            loop.ChainState(check_every=options["check_every"])  # refuses a bad value in one line
         if options.get("bucket", "auto") not in (True, False, "auto"):
             raise SamplerValueError(f"option bucket must be true, false or auto, got {options['bucket']!r}")
         return options

@@ -91,7 +91,7 @@ def geobfn_forward(model, active, n_nodes, edge_index, sample_steps=None, edge_a
         first_step=bfn.first_step_rule(options))
     theta_traj = []
     x = torch.zeros((n_nodes, sum(WIDTHS))).to(device)
-    state = loop.ChainState()
+    state = loop.ChainState(check_every=options.get("check_every", loop.CHECK_EVERY))
     x = loop.sample(chain, x, grid, state=state, callback=lambda info: theta_traj.append(
         (info.prediction.x0[:, :3], info.prediction.x0[:, 3:])))
     active.nfe = state.nfe + ADAPTER.final_calls  # the final t = 1 call below

@@ -195,7 +195,7 @@ def unigem_bfn_loop(model, active, n_samples, n_nodes, node_mask, edge_mask, con
         else:
             theta_traj.append((info.x if flavour == "optimal_sampling" else x0, aux))
 
-    state = loop.ChainState()
+    state = loop.ChainState(check_every=options.get("check_every", loop.CHECK_EVERY))
     x = loop.sample(chain, torch.zeros((int(segment_ids.numel()), sum(widths))).to(dev), grid, callback=record,
                     state=state)
     active.nfe = state.nfe + 1  # the final call below

@@ -300,3 +300,33 @@ def test_device_option_is_one_line_without_cuda(tmp_path):
     res = CliRunner().invoke(bench_command, ["--device", "cuda", "--n-samples", "1", "--out", str(tmp_path / "o")])
     assert res.exit_code != 0 and "Traceback" not in res.output
     assert "--device cuda: torch" in res.output and not (tmp_path / "o").exists()
+
+
+def test_check_every_is_checked_and_a_diverged_chain_names_its_first_bad_step(linear):
+    """The finiteness flag is read every ``check_every`` steps: a chain that goes non-finite at
+    step 3 of 8 stops at the next read and names step 3 and its model time."""
+    from stomax.errors import NonFiniteError, SamplerValueError
+
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(SamplerValueError, match="check_every"):
+            loop.ChainState(check_every=bad)
+    calls = []
+
+    class Breaks(_LinearAdapter):
+        name = "breaks-device-test"
+
+        def predict_eps(self, model, x_t, t, context):
+            calls.append(t)
+            eps = super().predict_eps(model, x_t, t, context)
+            return eps * float("nan") if len(calls) >= 3 else eps
+
+    adapter = Breaks()
+    plugins.register(adapter, name=adapter.name)
+    try:
+        chain = loop.Chain(linear, stomax.sampler("ddim"), noise=lambda like: torch.zeros_like(like))
+        state = loop.ChainState(check_every=4)
+        with pytest.raises(NonFiniteError, match=r"first at step 3\) at model time t=0\.75"):
+            loop.sample(chain, torch.ones(2, 3, 3), [k / 8 for k in range(8, -1, -1)], state=state)
+        assert len(calls) == 4  # stopped at the read after step 4, not at the end of the chain
+    finally:
+        plugins.unregister(adapter)
