@@ -217,9 +217,8 @@ class SASolver(Solver):
             nodes = [lam_t] + [p[0] for p in prev[:self.order - 1]]
             x0s = [x0] + [p[1] for p in prev[:self.order - 1]]
             start = self._stochastic(rec.x_t, _arr(rec.host[1]), sg_t, lam_p, lam_t, nodes, x0s, rec.noise)
-        if self.order == 1 or not prev:
-            if start is None:
-                return self.first_order(state, eps_hat, coeffs, noise, history)
+        if self.order == 1 or not prev:  # (no corrector ran: start is None)
+            return self.first_order(state, eps_hat, coeffs, noise, history)
         nodes = [lam_t] + [p[0] for p in prev[:self.order - 1]]
         x0s = [x0] + [p[1] for p in prev[:self.order - 1]]
         x_from = x_t if start is None else start

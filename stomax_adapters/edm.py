@@ -68,7 +68,8 @@ class _Run:
     ``k`` is at ``s = T-1-k``: the step never reads ``s`` off the device."""
 
     state: loop.ChainState
-    lattice: dict            # grid point -> its index in the descending grid of real steps
+    points: list             # the descending lattice grid of the real steps
+    lattice: dict            # grid point -> its index in ``points``
     calls: int = 0
 
 
@@ -213,7 +214,8 @@ class EDMAdapter(Adapter):
         k = grid.get(j)
         if k is None or k == 0:
             return None
-        return s, torch.full_like(t, list(grid)[k - 1]) / T
+        above = run.points[k - 1] if run is not None else list(grid)[k - 1]
+        return s, torch.full_like(t, above) / T
 
     def check_step_arguments(self, model, kwargs) -> None:
         if kwargs:
@@ -280,7 +282,7 @@ class EDMAdapter(Adapter):
         chain = loop.Chain(model, ap.sampler, noise=None)
         state.host = host
         state.validated = loop.validate(chain, grid, state.host)
-        return _Run(state, {p: i for i, p in enumerate(points)})
+        return _Run(state, points, {p: i for i, p in enumerate(points)})
 
     def host_schedule(self, model, times) -> list[tuple[float, float]]:
         """``(alpha_t, sigma_t)`` at each model time on the host, from one copy of the gamma table
